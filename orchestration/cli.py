@@ -10,7 +10,7 @@ import argparse
 import sys
 from collections.abc import Sequence
 
-from orchestration import cli_teachers
+import orchestration.cli_teachers as cli_teachers
 
 __all__ = ["build_parser", "main"]
 

@@ -1,0 +1,90 @@
+"""``make_teacher``: one entry point for every curriculum algorithm by name."""
+
+from __future__ import annotations
+
+import inspect
+from collections.abc import Sequence
+from typing import Any
+
+import numpy as np
+
+from teacher_service.teachers.again import AGAINPoolTeacher, AGAINRewardTeacher, AGAINTimeTeacher
+from teacher_service.teachers.alp_gmm import ALPGMMTeacher
+from teacher_service.teachers.base import Teacher
+from teacher_service.teachers.niches import INPoolTeacher, INRewardTeacher, INTimeTeacher
+from teacher_service.teachers.oracle import OracleTeacher
+from teacher_service.teachers.random_teacher import RandomTeacher
+
+__all__ = ["TEACHERS", "TEACHER_NAMES", "make_teacher", "needs_prior", "teacher_hyperparameters"]
+
+TEACHERS: dict[str, type[Teacher]] = {
+    cls.name: cls
+    for cls in (
+        RandomTeacher,
+        OracleTeacher,
+        ALPGMMTeacher,
+        INPoolTeacher,
+        INTimeTeacher,
+        INRewardTeacher,
+        AGAINPoolTeacher,
+        AGAINTimeTeacher,
+        AGAINRewardTeacher,
+    )
+}
+TEACHER_NAMES: tuple[str, ...] = tuple(TEACHERS)
+
+_COMMON = ("low", "high", "seed", "reward_range", "prior")
+
+
+def _teacher_class(name: str) -> type[Teacher]:
+    try:
+        return TEACHERS[name]
+    except (KeyError, TypeError):
+        raise ValueError(
+            f"unknown teacher {name!r}; choose one of: {', '.join(TEACHER_NAMES)}"
+        ) from None
+
+
+def needs_prior(name: str) -> bool:
+    """True for IN and AGAIN teachers, which distil a first run's prior."""
+    return "prior" in inspect.signature(_teacher_class(name).__init__).parameters
+
+
+def teacher_hyperparameters(name: str) -> dict[str, Any]:
+    """The named hyperparameters of teacher ``name`` with their (paper) defaults."""
+    parameters = inspect.signature(_teacher_class(name).__init__).parameters
+    return {
+        key: p.default
+        for key, p in parameters.items()
+        if key != "self" and key not in _COMMON and p.default is not inspect.Parameter.empty
+    }
+
+
+def make_teacher(
+    name: str,
+    low: Sequence[float] | np.ndarray,
+    high: Sequence[float] | np.ndarray,
+    seed: int,
+    reward_range: Sequence[float] = (-150.0, 350.0),
+    prior: dict[str, Any] | None = None,
+    **hyperparameters: Any,
+) -> Teacher:
+    """Build teacher ``name`` (one of :data:`TEACHER_NAMES`) on the box ``[low, high]``.
+
+    ``prior`` (the first run's ``export_prior()``) is required by IN/AGAIN teachers and
+    refused by the others; ``hyperparameters`` override the paper's defaults (see
+    :func:`teacher_hyperparameters`). Every problem raises a ``ValueError`` that names it.
+    """
+    cls = _teacher_class(name)
+    known = teacher_hyperparameters(name)
+    unknown = sorted(set(hyperparameters) - set(known))
+    if unknown:
+        raise ValueError(
+            f"unknown hyperparameter(s) {', '.join(unknown)} for teacher {name!r}; "
+            f"it takes: {', '.join(known) or 'none'}"
+        )
+    if needs_prior(name):
+        return cls(low, high, seed, reward_range, prior=prior, **hyperparameters)  # type: ignore[call-arg]
+    if prior is not None:
+        raise ValueError(f"teacher {name!r} takes no prior; only IN and AGAIN teachers do")
+    return cls(low, high, seed, reward_range, **hyperparameters)

@@ -1,0 +1,146 @@
+"""The task box and the reward range every teacher works in.
+
+A task is a point of the box ``[low, high]`` (for Stump Tracks: stump height in [0, 3]
+and spacing in [0, 6], paper Sec. 4). Returns are normalised to [0, 1] with the
+experiment's reward range before any learning-progress computation (AGAIN appendix B:
+"the LP dimension is normalized between 0 and 1, which requires to choose an approximate
+potential reward range, set to [-150, 350]").
+"""
+
+from __future__ import annotations
+
+import math
+from collections.abc import Sequence
+from dataclasses import dataclass
+
+import numpy as np
+
+__all__ = ["RewardRange", "TaskSpace"]
+
+# Tasks a hair outside the box (float round-off from a client) are accepted and clipped.
+_BOX_TOLERANCE = 1e-9
+
+
+@dataclass(frozen=True, eq=False)
+class TaskSpace:
+    """An axis-aligned box of task parameters."""
+
+    low: np.ndarray
+    """Lower corner, one float per task dimension."""
+    high: np.ndarray
+    """Upper corner; strictly greater than ``low`` in every dimension."""
+
+    @classmethod
+    def from_bounds(cls, low: Sequence[float] | np.ndarray, high: Sequence[float] | np.ndarray):
+        low_arr = np.array(low, dtype=np.float64).reshape(-1)
+        high_arr = np.array(high, dtype=np.float64).reshape(-1)
+        if low_arr.size == 0:
+            raise ValueError("task space needs at least one dimension (low is empty)")
+        if low_arr.shape != high_arr.shape:
+            raise ValueError(
+                f"task space low has {low_arr.size} dimensions but high has {high_arr.size}"
+            )
+        if not (np.all(np.isfinite(low_arr)) and np.all(np.isfinite(high_arr))):
+            raise ValueError(f"task space bounds must be finite, got low={low_arr} high={high_arr}")
+        if np.any(low_arr >= high_arr):
+            bad = int(np.argmax(low_arr >= high_arr))
+            raise ValueError(
+                f"task space needs low < high in every dimension; dimension {bad} has "
+                f"low={low_arr[bad]} >= high={high_arr[bad]}"
+            )
+        low_arr.setflags(write=False)
+        high_arr.setflags(write=False)
+        return cls(low_arr, high_arr)
+
+    @property
+    def dim(self) -> int:
+        return int(self.low.size)
+
+    @property
+    def width(self) -> np.ndarray:
+        return self.high - self.low
+
+    def same_as(
+        self, low: Sequence[float] | np.ndarray, high: Sequence[float] | np.ndarray
+    ) -> bool:
+        other_low = np.asarray(low, dtype=np.float64).reshape(-1)
+        other_high = np.asarray(high, dtype=np.float64).reshape(-1)
+        return (
+            other_low.shape == self.low.shape
+            and other_high.shape == self.high.shape
+            and bool(np.allclose(other_low, self.low) and np.allclose(other_high, self.high))
+        )
+
+    def uniform(self, rng: np.random.Generator) -> np.ndarray:
+        return rng.uniform(self.low, self.high)
+
+    def clip(self, task: np.ndarray) -> np.ndarray:
+        return np.clip(task, self.low, self.high)
+
+    def normalise(self, task: np.ndarray) -> np.ndarray:
+        """Map the box onto [0, 1]^d."""
+        return (task - self.low) / self.width
+
+    def denormalise(self, unit_task: np.ndarray) -> np.ndarray:
+        return self.low + unit_task * self.width
+
+    def validate_task(self, task: object) -> np.ndarray:
+        """Return ``task`` as a float64 vector inside the box, or raise ``ValueError``."""
+        try:
+            arr = np.asarray(task, dtype=np.float64)
+        except (TypeError, ValueError) as error:
+            raise ValueError(f"task must be a vector of {self.dim} numbers: {error}") from None
+        if arr.ndim != 1 or arr.size != self.dim:
+            raise ValueError(
+                f"task must have {self.dim} dimensions (shape ({self.dim},)), got shape {arr.shape}"
+            )
+        if not np.all(np.isfinite(arr)):
+            raise ValueError(f"task must be finite, got {arr.tolist()}")
+        slack = _BOX_TOLERANCE * self.width
+        if np.any(arr < self.low - slack) or np.any(arr > self.high + slack):
+            raise ValueError(
+                f"task {arr.tolist()} is outside the task space "
+                f"[{self.low.tolist()}, {self.high.tolist()}]"
+            )
+        return np.clip(arr, self.low, self.high)
+
+    def to_dict(self) -> dict[str, list[float]]:
+        return {"low": self.low.tolist(), "high": self.high.tolist()}
+
+
+@dataclass(frozen=True)
+class RewardRange:
+    """The approximate range of episodic returns, used to normalise them to [0, 1]."""
+
+    low: float
+    """Return mapped to 0 (lower returns are clipped)."""
+    high: float
+    """Return mapped to 1 (higher returns are clipped)."""
+
+    @classmethod
+    def from_pair(cls, reward_range: Sequence[float]) -> RewardRange:
+        try:
+            low, high = (float(x) for x in reward_range)
+        except (TypeError, ValueError):
+            raise ValueError(
+                f"reward_range must be a pair (low, high) of numbers, got {reward_range!r}"
+            ) from None
+        if not (math.isfinite(low) and math.isfinite(high)) or low >= high:
+            raise ValueError(f"reward_range needs finite low < high, got ({low}, {high})")
+        return cls(low, high)
+
+    def validate(self, reward: object) -> float:
+        """Return ``reward`` as a finite float, or raise ``ValueError``."""
+        if isinstance(reward, bool) or not isinstance(reward, int | float | np.number):
+            raise ValueError(f"reward must be a real number, got {type(reward).__name__}")
+        value = float(reward)
+        if not math.isfinite(value):
+            raise ValueError(f"reward must be finite, got {value}")
+        return value
+
+    def normalise(self, reward: float) -> float:
+        unit = (reward - self.low) / (self.high - self.low)
+        return min(1.0, max(0.0, unit))
+
+    def to_list(self) -> list[float]:
+        return [self.low, self.high]
