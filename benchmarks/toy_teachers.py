@@ -1,0 +1,236 @@
+"""The paper's protocol at toy scale, and the teachers' per-call costs.
+
+For each seed, on the grid student of ``student_worker.toy`` (AGAIN Sec. 4 protocol with
+episodes instead of env steps):
+
+- ALP-GMM (rho = 10%) and Random run for E episodes;
+- the first E/2 episodes of the ALP-GMM run are the first run: its prior feeds IN-P/T/R
+  and AGAIN-P/T/R, which run E/2 more episodes on a fresh student ("from scratch") or on
+  the first run's student ("fine-tune"), so every condition spends E episodes in total;
+- Oracle runs for E.
+
+Prints % of mastered cells (mean ± std over seeds) at E/2 and E, Welch's t-test against
+ALP-GMM at E (``*`` better, ``-`` worse, p < 0.05), then the per-call costs of the
+teachers (``update`` at 1k and 100k episodes of history, ``sample_task``, one refit).
+
+    python benchmarks/toy_teachers.py [--seeds 30] [--episodes 20000] [--workers 2]
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import multiprocessing
+import sys
+import time
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+from scipy import stats
+
+from student_worker.toy import ToyStudent, ToyStudentConfig
+from teacher_service.teachers import ALPGMMTeacher, make_teacher
+from teacher_service.threads import limit_threads
+
+LOW, HIGH = [0.0, 0.0], [3.0, 6.0]  # the Stump Tracks box; the toy maps any box onto its grid
+REWARD_RANGE = (0.0, 1.0)  # toy returns are competences / 100
+SECOND_RUNS = ("in-p", "in-t", "in-r", "again-p", "again-t", "again-r")
+CONDITIONS = (
+    *(f"{name}{suffix}" for name in reversed(SECOND_RUNS) for suffix in ("", " (fine-tune)")),
+    "alp-gmm",
+    "oracle",
+    "random",
+)
+
+
+@dataclass(frozen=True)
+class Protocol:
+    episodes: int
+    grid_transform: str
+    reward_noise: float
+
+
+def run_episodes(teacher: Any, student: ToyStudent, episodes: int) -> None:
+    for _ in range(episodes):
+        task = teacher.sample_task()
+        teacher.update(task, student.episode(task))
+
+
+def run_seed(args: tuple[int, np.random.SeedSequence, Protocol]) -> dict[str, tuple[float, float]]:
+    """Scores (at E/2, at E) of every condition for one seed; NaN where not applicable."""
+    limit_threads(1)
+    index, seed_seq, protocol = args
+    half = protocol.episodes // 2
+    student_seed, *teacher_seeds = (
+        int(s.generate_state(1)[0]) for s in seed_seq.spawn(2 + len(CONDITIONS))
+    )
+    seeds = dict(zip(CONDITIONS, teacher_seeds, strict=False))
+    config = ToyStudentConfig(
+        grid_transform=protocol.grid_transform, reward_noise=protocol.reward_noise
+    )
+
+    def student() -> ToyStudent:
+        # Same seed: the same kind of student (same grid layout), with no competence.
+        return ToyStudent(LOW, HIGH, student_seed, config)
+
+    scores: dict[str, tuple[float, float]] = {}
+
+    first_student = student()
+    alp_gmm = make_teacher("alp-gmm", LOW, HIGH, seeds["alp-gmm"], REWARD_RANGE, rho=0.1)
+    run_episodes(alp_gmm, first_student, half)
+    prior = alp_gmm.export_prior()
+    at_half = first_student.score()
+    first_run_competence = first_student.state_dict()
+    run_episodes(alp_gmm, first_student, protocol.episodes - half)
+    scores["alp-gmm"] = (at_half, first_student.score())
+
+    for name in SECOND_RUNS:
+        for fine_tune in (False, True):
+            condition = f"{name} (fine-tune)" if fine_tune else name
+            second_student = student()
+            if fine_tune:
+                second_student.load_state_dict(first_run_competence)
+            teacher = make_teacher(name, LOW, HIGH, seeds[condition], REWARD_RANGE, prior=prior)
+            run_episodes(teacher, second_student, protocol.episodes - half)
+            scores[condition] = (float("nan"), second_student.score())
+
+    for name in ("random", "oracle"):
+        baseline_student = student()
+        extra: dict[str, Any] = {}
+        if name == "oracle":
+            easy, hard = baseline_student.oracle_corners()
+            extra = {"easy_corner": easy, "hard_corner": hard, "reward_threshold": 0.75}
+        teacher = make_teacher(name, LOW, HIGH, seeds[name], REWARD_RANGE, **extra)
+        run_episodes(teacher, baseline_student, half)
+        at_half = baseline_student.score()
+        run_episodes(teacher, baseline_student, protocol.episodes - half)
+        scores[name] = (at_half, baseline_student.score())
+    print(f"  seed {index} done", file=sys.stderr, flush=True)
+    return scores
+
+
+def welch_mark(values: np.ndarray, reference: np.ndarray) -> str:
+    """``*`` significantly better than the reference, ``-`` worse (Welch, p < 0.05)."""
+    if values.size < 2 or np.array_equal(values, reference):
+        return ""
+    result = stats.ttest_ind(values, reference, equal_var=False)
+    if not np.isfinite(result.pvalue) or result.pvalue >= 0.05:
+        return ""
+    return "*" if values.mean() > reference.mean() else "-"
+
+
+def format_table(results: list[dict[str, tuple[float, float]]], episodes: int) -> str:
+    def cell(values: np.ndarray, mark: str = "") -> str:
+        if np.all(np.isnan(values)):
+            return "—"
+        return f"{np.mean(values):.1f} ± {np.std(values):.1f}{mark}"
+
+    reference = np.array([r["alp-gmm"][1] for r in results])
+    lines = [
+        f"| condition | % mastered at E/2 = {episodes // 2} | % mastered at E = {episodes} |",
+        "|---|---|---|",
+    ]
+    for condition in CONDITIONS:
+        half = np.array([r[condition][0] for r in results])
+        full = np.array([r[condition][1] for r in results])
+        mark = "" if condition == "alp-gmm" else welch_mark(full, reference)
+        lines.append(f"| {condition} | {cell(half)} | {cell(full, mark)} |")
+    return "\n".join(lines)
+
+
+def timed_calls(call: Any, count: int) -> np.ndarray:
+    durations = np.empty(count)
+    for i in range(count):
+        start = time.perf_counter()
+        call()
+        durations[i] = time.perf_counter() - start
+    return durations
+
+
+def measure_costs(seed: int) -> dict[str, float]:
+    """Median/p99 costs in microseconds (refit in milliseconds)."""
+    rng = np.random.default_rng(seed)
+    student = ToyStudent(LOW, HIGH, seed)
+    costs: dict[str, float] = {}
+
+    def fill(teacher: Any, episodes: int) -> None:
+        run_episodes(teacher, student, episodes)
+
+    def update_cost(teacher: Any, label: str) -> None:
+        tasks = [teacher.space.uniform(rng) for _ in range(2000)]
+        rewards = rng.random(2000)
+        calls = iter(zip(tasks, rewards, strict=True))
+
+        def one() -> None:
+            task, reward = next(calls)
+            teacher.update(task, float(reward))
+
+        durations = timed_calls(one, 2000) * 1e6
+        costs[f"update median @{label}"] = float(np.median(durations))
+        costs[f"update p99 @{label}"] = float(np.percentile(durations, 99))
+
+    # 1k history, real refits every 250 episodes: report the calls without a refit.
+    small = make_teacher("alp-gmm", LOW, HIGH, seed, REWARD_RANGE, fit_rate=10**9)
+    fill(small, 1000)
+    update_cost(small, "1k")
+    # 100k history: fit_rate out of reach so the fill takes seconds, not minutes.
+    large = make_teacher("alp-gmm", LOW, HIGH, seed, REWARD_RANGE, fit_rate=10**9)
+    fill(large, 100_000)
+    update_cost(large, "100k")
+
+    fitted = make_teacher("alp-gmm", LOW, HIGH, seed, REWARD_RANGE)
+    fill(fitted, 1000)
+    durations = timed_calls(fitted.sample_task, 5000) * 1e6
+    costs["sample_task median"] = float(np.median(durations))
+    costs["sample_task p99"] = float(np.percentile(durations, 99))
+    assert isinstance(fitted, ALPGMMTeacher)
+    costs["refit median (ms)"] = float(np.median(timed_calls(fitted._fit, 10)) * 1e3)
+    return costs
+
+
+def main(argv: list[str] | None = None) -> int:
+    parser = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
+    parser.add_argument("--seeds", type=int, default=30, help="seeds per condition (30)")
+    parser.add_argument("--episodes", type=int, default=20_000, help="total budget E (20000)")
+    parser.add_argument("--workers", type=int, default=2, help="processes (one per CPU)")
+    parser.add_argument("--seed", type=int, default=0, help="root seed of the whole study")
+    parser.add_argument("--grid-transform", default="flip", choices=("none", "flip", "shuffle"))
+    parser.add_argument("--reward-noise", type=float, default=0.0)
+    parser.add_argument("--skip-costs", action="store_true", help="only the protocol table")
+    parser.add_argument("--json", type=Path, help="also write the raw scores here")
+    args = parser.parse_args(argv)
+    limit_threads(1)
+
+    protocol = Protocol(args.episodes, args.grid_transform, args.reward_noise)
+    seeds = np.random.SeedSequence(args.seed).spawn(args.seeds)
+    jobs = [(i, s, protocol) for i, s in enumerate(seeds)]
+    print(
+        f"toy protocol: {args.seeds} seeds x {len(CONDITIONS)} conditions, E = {args.episodes} "
+        f"episodes, grid transform {args.grid_transform!r}, {args.workers} workers",
+        file=sys.stderr,
+    )
+    start = time.perf_counter()
+    if args.workers > 1:
+        with multiprocessing.get_context("spawn").Pool(args.workers) as pool:
+            results = pool.map(run_seed, jobs, chunksize=1)
+    else:
+        results = [run_seed(job) for job in jobs]
+    elapsed = time.perf_counter() - start
+    print(format_table(results, args.episodes))
+    print(f"\n({elapsed:.0f} s wall clock)")
+    if args.json:
+        args.json.write_text(json.dumps(results, indent=1))
+
+    if not args.skip_costs:
+        costs = measure_costs(args.seed)
+        print("\n| teacher call | cost |\n|---|---|")
+        for label, value in costs.items():
+            unit = "ms" if "(ms)" in label else "µs"
+            print(f"| {label.replace(' (ms)', '')} | {value:.1f} {unit} |")
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
