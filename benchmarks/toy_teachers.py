@@ -23,6 +23,7 @@ import json
 import multiprocessing
 import sys
 import time
+import warnings
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
@@ -115,7 +116,11 @@ def welch_mark(values: np.ndarray, reference: np.ndarray) -> str:
     """``*`` significantly better than the reference, ``-`` worse (Welch, p < 0.05)."""
     if values.size < 2 or np.array_equal(values, reference):
         return ""
-    result = stats.ttest_ind(values, reference, equal_var=False)
+    with warnings.catch_warnings():
+        # Nearly constant samples (e.g. an Oracle that always ends at the same cell) make
+        # scipy warn about precision; the p-value is still what we report.
+        warnings.simplefilter("ignore", RuntimeWarning)
+        result = stats.ttest_ind(values, reference, equal_var=False)
     if not np.isfinite(result.pvalue) or result.pvalue >= 0.05:
         return ""
     return "*" if values.mean() > reference.mean() else "-"

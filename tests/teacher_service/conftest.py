@@ -1,0 +1,37 @@
+"""Shared fixtures for the teacher tests: a real first run on the toy student."""
+
+from __future__ import annotations
+
+from typing import Any
+
+import numpy as np
+import pytest
+
+from student_worker.toy import ToyStudent
+from teacher_service.teachers import Teacher, make_teacher
+
+LOW, HIGH = [0.0, 0.0], [3.0, 6.0]
+TOY_REWARDS = (0.0, 1.0)
+
+
+def drive(teacher: Teacher, student: ToyStudent, episodes: int) -> list[np.ndarray]:
+    """Run ``episodes`` sample/update rounds; return the tasks that were proposed."""
+    tasks = []
+    for _ in range(episodes):
+        task = teacher.sample_task()
+        teacher.update(task, student.episode(task))
+        tasks.append(task)
+    return tasks
+
+
+@pytest.fixture(scope="session")
+def first_run() -> tuple[Teacher, dict[str, Any]]:
+    """An ALP-GMM first run of 3000 episodes on the toy student, and its prior."""
+    teacher = make_teacher("alp-gmm", LOW, HIGH, seed=11, reward_range=TOY_REWARDS)
+    drive(teacher, ToyStudent(LOW, HIGH, seed=3), 3000)
+    return teacher, teacher.export_prior()
+
+
+@pytest.fixture(scope="session")
+def prior(first_run: tuple[Teacher, dict[str, Any]]) -> dict[str, Any]:
+    return first_run[1]

@@ -1,0 +1,98 @@
+"""IN-P / IN-T / IN-R (AGAIN appendix B, Algorithms 2-4)."""
+
+import copy
+
+import numpy as np
+import pytest
+
+from student_worker.toy import ToyStudent
+from teacher_service.teachers import Prior, make_teacher
+from tests.teacher_service.conftest import HIGH, LOW, TOY_REWARDS, drive
+
+
+def test_delta_lp_filter_builds_c_and_r(prior):
+    parsed = Prior.from_dict(prior)
+    niches = parsed.niches(0.1)
+    expected_c = [g for g in parsed.gmms if np.any(g.mixture.alp > 0.1)]
+    assert len(niches) == len(expected_c) > 0
+    for kept, raw in zip(niches.gmms, expected_c, strict=True):
+        assert np.all(kept.alp > 0.1)
+        assert kept.size == int(np.sum(raw.mixture.alp > 0.1))
+        assert set(kept.sources) == {"in"}
+    assert list(niches.thresholds) == [g.reward_mean for g in expected_c]
+    # A stricter threshold keeps fewer Gaussians.
+    assert sum(g.size for g in parsed.niches(0.5).gmms) < sum(g.size for g in niches.gmms)
+
+
+def test_in_p_pools_every_niche(prior):
+    teacher = make_teacher("in-p", LOW, HIGH, 2, TOY_REWARDS, prior=prior)
+    niches = Prior.from_dict(prior).niches(0.1)
+    state = teacher.curriculum_state()
+    assert len(state.gaussians) == sum(g.size for g in niches.gmms)
+    assert state.random_ratio == 0.0 and state.fit_count == 0
+    drive(teacher, ToyStudent(LOW, HIGH, seed=3), 600)
+    assert teacher.curriculum_state().in_index == 0
+
+
+def test_in_t_steps_through_c_every_update_rate(prior):
+    teacher = make_teacher("in-t", LOW, HIGH, 2, TOY_REWARDS, prior=prior, update_rate=100)
+    length = teacher.curriculum_state().in_length
+    assert length is not None and length >= 3
+    for expected in range(length + 2):
+        assert teacher.curriculum_state().in_index == min(expected, length - 1)
+        drive(teacher, ToyStudent(LOW, HIGH, seed=3), 100)
+
+
+def test_in_r_advances_when_window_mean_reaches_threshold(prior):
+    teacher = make_teacher("in-r", LOW, HIGH, 2, TOY_REWARDS, prior=prior, reward_window=10)
+    threshold = Prior.from_dict(prior).niches(0.1).thresholds[0]
+    below = threshold - 0.05
+    for _ in range(30):  # the window fills but its mean stays below R[0]
+        teacher.update(teacher.sample_task(), below)
+    assert teacher.curriculum_state().in_index == 0
+    assert teacher.curriculum_state().extra["window_size"] == 10
+    for _ in range(9):  # not yet: the window mean is still below the threshold
+        teacher.update(teacher.sample_task(), 1.0)
+    state = teacher.curriculum_state()
+    if state.extra["window_mean"] >= threshold:
+        assert state.in_index == 1
+    teacher.update(teacher.sample_task(), 1.0)
+    state = teacher.curriculum_state()
+    assert state.in_index == 1
+    assert state.extra["window_size"] < 10  # cleared on advance
+
+
+def test_in_teachers_need_a_compatible_prior(prior):
+    for name in ("in-p", "in-t", "in-r", "again-p", "again-t", "again-r"):
+        with pytest.raises(ValueError, match="needs a prior"):
+            make_teacher(name, LOW, HIGH, 1, TOY_REWARDS)
+        with pytest.raises(ValueError, match="another task space"):
+            make_teacher(name, [0, 0], [3, 5], 1, TOY_REWARDS, prior=prior)
+        with pytest.raises(ValueError, match="another task space"):
+            make_teacher(name, [0, 0, 0], [3, 6, 1], 1, TOY_REWARDS, prior=prior)
+        with pytest.raises(ValueError, match="reward_range"):
+            make_teacher(name, LOW, HIGH, 1, (-150, 350), prior=prior)
+
+
+def test_malformed_priors_are_named(prior):
+    broken = copy.deepcopy(prior)
+    del broken["gmms"][0]["means"]
+    with pytest.raises(ValueError, match="missing the field 'means'"):
+        make_teacher("in-p", LOW, HIGH, 1, TOY_REWARDS, prior=broken)
+    with pytest.raises(ValueError, match="version"):
+        make_teacher("in-p", LOW, HIGH, 1, TOY_REWARDS, prior={**prior, "version": 99})
+    wrong_dim = copy.deepcopy(prior)
+    wrong_dim["gmms"][0]["means"] = [[0.0, 0.0, 0.0, 0.0]] * len(wrong_dim["gmms"][0]["weights"])
+    with pytest.raises(ValueError, match="shape"):
+        make_teacher("in-p", LOW, HIGH, 1, TOY_REWARDS, prior=wrong_dim)
+    with pytest.raises(ValueError, match="must be a dict"):
+        make_teacher("in-p", LOW, HIGH, 1, TOY_REWARDS, prior="prior.json")
+
+
+def test_empty_expert_curriculum_falls_back_to_uniform(prior):
+    teacher = make_teacher("in-r", LOW, HIGH, 1, TOY_REWARDS, prior=prior, delta_lp=1.0)
+    state = teacher.curriculum_state()
+    assert state.in_length == 0 and state.gaussians == () and state.random_ratio == 1.0
+    tasks = np.array([teacher.sample_task() for _ in range(2000)])
+    assert np.allclose(tasks.mean(axis=0), [1.5, 3.0], atol=0.15)
+    teacher.update(tasks[0], 0.5)
