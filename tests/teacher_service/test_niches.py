@@ -51,15 +51,16 @@ def test_in_r_advances_when_window_mean_reaches_threshold(prior):
         teacher.update(teacher.sample_task(), below)
     assert teacher.curriculum_state().in_index == 0
     assert teacher.curriculum_state().extra["window_size"] == 10
-    for _ in range(9):  # not yet: the window mean is still below the threshold
+    # Each return of 1.0 replaces a low one; the first k whose window mean reaches R[0]:
+    k = next(k for k in range(1, 11) if (k + (10 - k) * below) / 10 >= threshold)
+    for _ in range(k - 1):
         teacher.update(teacher.sample_task(), 1.0)
-    state = teacher.curriculum_state()
-    if state.extra["window_mean"] >= threshold:
-        assert state.in_index == 1
+    assert teacher.curriculum_state().in_index == 0
     teacher.update(teacher.sample_task(), 1.0)
     state = teacher.curriculum_state()
     assert state.in_index == 1
-    assert state.extra["window_size"] < 10  # cleared on advance
+    assert state.extra["window_size"] == 0  # cleared on advance
+    assert state.extra["threshold"] == Prior.from_dict(prior).niches(0.1).thresholds[1]
 
 
 def test_in_teachers_need_a_compatible_prior(prior):
