@@ -1,0 +1,68 @@
+"""Domain errors of the teacher service and the one place they become gRPC status codes.
+
+The registry raises these (and the teachers raise ``ValueError``); the servicer never picks
+a status code itself: it calls :func:`status_for` on whatever escaped the domain.
+"""
+
+from __future__ import annotations
+
+import grpc
+
+__all__ = [
+    "AlreadyExistsError",
+    "FailedPreconditionError",
+    "NotFoundError",
+    "ResourceExhaustedError",
+    "ServiceError",
+    "StoreError",
+    "UnavailableError",
+    "status_for",
+]
+
+
+class ServiceError(Exception):
+    """Base class of the service's domain errors; ``str(error)`` is for a person."""
+
+
+class NotFoundError(ServiceError):
+    """An unknown classroom, student or task id."""
+
+
+class AlreadyExistsError(ServiceError):
+    """A classroom or student id that is already taken."""
+
+
+class FailedPreconditionError(ServiceError):
+    """A valid request the current state cannot serve (e.g. a prior not fitted yet)."""
+
+
+class ResourceExhaustedError(ServiceError):
+    """A per-student or per-server limit was reached."""
+
+
+class UnavailableError(ServiceError):
+    """The service is shutting down or lost its store; retry elsewhere or later."""
+
+
+class StoreError(ServiceError):
+    """The durable store failed: what was not committed was not acknowledged."""
+
+
+_CODES: tuple[tuple[type[BaseException], grpc.StatusCode], ...] = (
+    (NotFoundError, grpc.StatusCode.NOT_FOUND),
+    (AlreadyExistsError, grpc.StatusCode.ALREADY_EXISTS),
+    (FailedPreconditionError, grpc.StatusCode.FAILED_PRECONDITION),
+    (ResourceExhaustedError, grpc.StatusCode.RESOURCE_EXHAUSTED),
+    (UnavailableError, grpc.StatusCode.UNAVAILABLE),
+    (StoreError, grpc.StatusCode.UNAVAILABLE),
+    # The teachers and the proto converters report bad input as ValueError.
+    (ValueError, grpc.StatusCode.INVALID_ARGUMENT),
+)
+
+
+def status_for(error: BaseException) -> tuple[grpc.StatusCode, str]:
+    """The status code and message a client sees for ``error``."""
+    for kind, code in _CODES:
+        if isinstance(error, kind):
+            return code, str(error) or kind.__name__
+    return grpc.StatusCode.INTERNAL, f"internal error ({type(error).__name__}): {error}"

@@ -1,0 +1,680 @@
+"""Classrooms and their students: the one object that holds the service's state.
+
+Each student owns a teacher, a lock and a little bookkeeping (its event counter, the
+tasks issued and not reported yet, its recent episodes). A request locks only its own
+student, so one student's ALP-GMM refit (about 100 ms of scikit-learn inside ``update``)
+never blocks another student's requests; the registry-wide lock guards only the
+dictionaries of classrooms and students.
+
+Durability protocol, per request: under the student's lock, validate, apply to the
+teacher, and queue the matching events (and a snapshot after a refit) with the store;
+then release the lock and wait for the group commit before acknowledging. The store's
+queue is FIFO, so a later request of the same student that saw this state commits after
+it; a duplicate report waits on the student's latest write for the same reason.
+"""
+
+from __future__ import annotations
+
+import math
+import re
+import threading
+from collections import OrderedDict, deque
+from collections.abc import Sequence
+from dataclasses import dataclass, replace
+from typing import Any
+
+import numpy as np
+
+from teacher_service.errors import (
+    AlreadyExistsError,
+    FailedPreconditionError,
+    NotFoundError,
+    ResourceExhaustedError,
+    StoreError,
+    UnavailableError,
+)
+from teacher_service.models import (
+    ClassroomInfo,
+    ClassroomSpec,
+    CurriculumView,
+    IssuedTask,
+    ReportAck,
+    StudentInfo,
+    TeacherSpec,
+)
+from teacher_service.store import ISSUE, REPORT, Op, Store, StudentRow, Ticket
+from teacher_service.teachers import (
+    Teacher,
+    decode_state,
+    encode_state,
+    make_teacher,
+    needs_prior,
+)
+from teacher_service.teachers.task_space import RewardRange, TaskSpace
+
+__all__ = ["Limits", "Registry"]
+
+_ID = re.compile(r"^[A-Za-z0-9._-]{1,128}$")
+_TASK_ID = re.compile(r"^t(\d{1,18})\.(\d{1,18})$")
+_ANSWERS_KEPT = 1024
+
+
+@dataclass(frozen=True)
+class Limits:
+    """Bounds that keep one misbehaving client from exhausting the server."""
+
+    max_outstanding_tasks: int = 1024
+    """Tasks a student may hold without reporting them."""
+    max_dimensions: int = 64
+    """Task-space dimensions of a classroom."""
+    max_students: int = 100_000
+    """Students in the whole service."""
+    recent_kept: int = 500
+    """Recent episodes kept per student for GetCurriculumState."""
+    snapshot_every: int = 500
+    """Events between snapshots when the curriculum does not change."""
+    commit_timeout_s: float = 30.0
+    """How long a request waits for its group commit."""
+
+
+def check_id(kind: str, value: str) -> str:
+    if not isinstance(value, str) or not _ID.match(value):
+        raise ValueError(
+            f"{kind} id must be 1 to 128 characters from A-Z a-z 0-9 . _ -, got {value!r}"
+        )
+    return value
+
+
+def task_id(key: int, n: int) -> str:
+    return f"t{key}.{n}"
+
+
+class _Student:
+    """One student's live state; every field is guarded by ``lock``."""
+
+    def __init__(
+        self,
+        key: int,
+        classroom: ClassroomSpec,
+        student_id: str,
+        spec: TeacherSpec,
+        prior_origin: str,
+        teacher: Teacher,
+        recent_kept: int,
+    ) -> None:
+        self.key = key
+        self.classroom = classroom
+        self.student_id = student_id
+        self.spec = spec
+        self.prior_origin = prior_origin
+        self.teacher = teacher
+        self.lock = threading.Lock()
+        self.changed = threading.Condition(self.lock)
+        self.seq = 0
+        self.next_n = 0
+        self.outstanding: dict[int, np.ndarray] = {}
+        self.answers: OrderedDict[int, int] = OrderedDict()
+        self.recent: deque[tuple[np.ndarray, float]] = deque(maxlen=recent_kept)
+        self.version = 0
+        self.since_snapshot = 0
+        self.marker = _marker(teacher)
+        self.last_ticket: Ticket | None = None
+        self.deleted = False
+
+    # -- mutations (lock held); each returns the store ops it implies --------------
+
+    def issue(self) -> tuple[IssuedTask, Op]:
+        task = self.teacher.sample_task()
+        n = self.next_n
+        self.next_n += 1
+        self.seq += 1
+        self.outstanding[n] = task
+        return IssuedTask(task_id(self.key, n), task.copy()), Store.op_issue(
+            self.key, self.seq, n, task
+        )
+
+    def apply_report(self, n: int, reward: float, next_n: int | None) -> tuple[bool, Op]:
+        task = self.outstanding[n]
+        self.teacher.update(task, reward)  # raises ValueError, changing nothing
+        del self.outstanding[n]
+        self.seq += 1
+        self.recent.append((task, reward))
+        marker = _marker(self.teacher)
+        changed = marker != self.marker
+        if changed:
+            self.marker = marker
+            self.version += 1
+        return changed, Store.op_report(self.key, self.seq, n, task, reward, next_n)
+
+    def snapshot_op(self) -> Op:
+        ns = np.array(sorted(self.outstanding), dtype=np.int64)
+        tasks = np.array([self.outstanding[n] for n in ns], dtype=np.float64).reshape(
+            len(ns), self.classroom.dim
+        )
+        state = {
+            "teacher": self.teacher.state_dict(),
+            "next_n": self.next_n,
+            "version": self.version,
+            "outstanding_n": ns,
+            "outstanding_tasks": tasks,
+        }
+        self.since_snapshot = 0
+        return Store.op_snapshot(self.key, self.seq, encode_state(state))
+
+    def remember_answer(self, reported: int, issued: int) -> None:
+        self.answers[reported] = issued
+        if len(self.answers) > _ANSWERS_KEPT:
+            self.answers.popitem(last=False)
+
+    def info(self) -> StudentInfo:
+        hyper = {k: v for k, v in self.teacher.hyperparameters().items() if v is not None}
+        return StudentInfo(
+            self.classroom.classroom_id,
+            self.student_id,
+            replace(self.spec, hyperparameters=hyper),
+            self.teacher.episodes,
+            self.next_n,
+            len(self.outstanding),
+            self.prior_origin,
+        )
+
+
+def _marker(teacher: Teacher) -> tuple[int, int | None, int]:
+    """What changes on a refit or a curriculum advance."""
+    state = teacher.curriculum_state()
+    return state.fit_count, state.in_index, len(state.gaussians)
+
+
+class Registry:
+    """Every classroom and student of one service, backed by one :class:`Store`."""
+
+    def __init__(self, store: Store, limits: Limits | None = None) -> None:
+        self.store = store
+        self.limits = limits or Limits()
+        self._lock = threading.Lock()
+        self._classrooms: dict[str, ClassroomSpec] = {}
+        self._students: dict[str, dict[str, _Student]] = {}
+        self._next_key = 1
+        self._failed: str | None = None
+        self._closed = False
+        self._load()
+
+    # -- start-up --------------------------------------------------------------------
+
+    def _load(self) -> None:
+        for classroom_id, spec in self.store.classrooms():
+            self._classrooms[classroom_id] = ClassroomSpec(
+                classroom_id,
+                tuple(spec["names"]),
+                tuple(spec["low"]),
+                tuple(spec["high"]),
+                (spec["reward_range"][0], spec["reward_range"][1]),
+            )
+            self._students[classroom_id] = {}
+        for row in self.store.students():
+            student = self._restore(row)
+            self._students[row.classroom_id][row.student_id] = student
+        self._next_key = self.store.next_student_key()
+
+    def _restore(self, row: StudentRow) -> _Student:
+        classroom = self._classrooms[row.classroom_id]
+        spec = TeacherSpec(row.spec["algorithm"], row.spec["seed"], row.spec["hyperparameters"])
+        teacher = _build_teacher(classroom, spec, row.prior)
+        student = _Student(
+            row.key,
+            classroom,
+            row.student_id,
+            spec,
+            row.spec.get("prior_origin", ""),
+            teacher,
+            self.limits.recent_kept,
+        )
+        after = 0
+        snapshot = self.store.snapshot(row.key)
+        if snapshot is not None:
+            after, blob = snapshot
+            state = decode_state(blob)
+            teacher.load_state_dict(state["teacher"])
+            student.seq = after
+            student.next_n = int(state["next_n"])
+            student.version = int(state["version"])
+            for n, task in zip(state["outstanding_n"], state["outstanding_tasks"], strict=True):
+                student.outstanding[int(n)] = np.array(task, dtype=np.float64)
+            student.marker = _marker(teacher)
+        for event in self.store.events_after(row.key, after):
+            if event.seq != student.seq + 1:
+                raise StoreError(
+                    f"event log of student {row.student_id!r} has a gap at {event.seq}"
+                )
+            if event.kind == ISSUE:
+                task = teacher.sample_task()
+                if event.task_n != student.next_n or not np.array_equal(task, event.task):
+                    raise StoreError(
+                        f"replay of student {row.student_id!r} diverged at event {event.seq}: "
+                        "the teacher did not reproduce the logged task"
+                    )
+                student.next_n += 1
+                student.outstanding[event.task_n] = task
+                student.seq = event.seq
+            elif event.kind == REPORT:
+                if event.reward is None or event.task_n not in student.outstanding:
+                    raise StoreError(
+                        f"event log of student {row.student_id!r} reports task "
+                        f"{event.task_n}, which is not outstanding at event {event.seq}"
+                    )
+                student.apply_report(event.task_n, event.reward, event.next_n)
+            student.since_snapshot += 1
+        for event in self.store.last_reports(row.key, _ANSWERS_KEPT):
+            if event.next_n is not None:
+                student.remember_answer(event.task_n, event.next_n)
+        student.recent.clear()
+        for event in self.store.last_reports(row.key, self.limits.recent_kept):
+            assert event.reward is not None
+            student.recent.append((event.task, event.reward))
+        return student
+
+    # -- classrooms --------------------------------------------------------------------
+
+    def create_classroom(self, spec: ClassroomSpec) -> ClassroomInfo:
+        self._check_usable()
+        check_id("classroom", spec.classroom_id)
+        spec = _checked_classroom(spec, self.limits.max_dimensions)
+        with self._lock:
+            if spec.classroom_id in self._classrooms:
+                raise AlreadyExistsError(f"classroom {spec.classroom_id!r} already exists")
+            ticket = self.store.submit(
+                [
+                    Store.op_put_classroom(
+                        spec.classroom_id,
+                        {
+                            "names": list(spec.names),
+                            "low": list(spec.low),
+                            "high": list(spec.high),
+                            "reward_range": list(spec.reward_range),
+                        },
+                    )
+                ]
+            )
+            self._wait(ticket)
+            self._classrooms[spec.classroom_id] = spec
+            self._students[spec.classroom_id] = {}
+        return ClassroomInfo(spec)
+
+    def get_classroom(self, classroom_id: str) -> ClassroomInfo:
+        spec = self._classroom(classroom_id)
+        students = list(self._students.get(classroom_id, {}).values())
+        infos = []
+        for student in students:
+            with student.lock:
+                infos.append(student.info())
+        return ClassroomInfo(spec, tuple(infos))
+
+    def list_classrooms(self) -> list[ClassroomInfo]:
+        ids = sorted(self._classrooms)
+        result = []
+        for classroom_id in ids:
+            try:
+                result.append(self.get_classroom(classroom_id))
+            except NotFoundError:  # deleted meanwhile
+                continue
+        return result
+
+    def delete_classroom(self, classroom_id: str) -> None:
+        self._check_usable()
+        with self._lock:
+            self._classroom(classroom_id)
+            students = self._students.pop(classroom_id)
+            del self._classrooms[classroom_id]
+            for student in students.values():
+                with student.lock:
+                    student.deleted = True
+                    student.changed.notify_all()
+            self._wait(self.store.submit(Store.ops_delete_classroom(classroom_id)))
+
+    # -- students ------------------------------------------------------------------------
+
+    def add_student(
+        self,
+        classroom_id: str,
+        student_id: str,
+        spec: TeacherSpec,
+        prior: dict[str, Any] | None = None,
+        prior_from: str | None = None,
+    ) -> StudentInfo:
+        """Add a student; its prior is ``prior`` (uploaded) or ``prior_from``'s export."""
+        self._check_usable()
+        check_id("student", student_id)
+        classroom = self._classroom(classroom_id)
+        if isinstance(spec.seed, bool) or not isinstance(spec.seed, int) or spec.seed < 0:
+            raise ValueError(f"seed must be a non-negative integer, got {spec.seed!r}")
+        if spec.seed >= 2**63:
+            raise ValueError(f"seed must be below 2**63, got {spec.seed}")
+        if prior is not None and prior_from is not None:
+            raise ValueError("give either an uploaded prior or a student to take it from, not both")
+        origin = ""
+        if prior_from is not None:
+            source = self._student(classroom_id, prior_from)
+            with source.lock:
+                try:
+                    prior = source.teacher.export_prior()
+                except ValueError as error:
+                    raise FailedPreconditionError(
+                        f"student {prior_from!r} has no prior to give: {error}"
+                    ) from None
+            if not prior["gmms"]:
+                raise FailedPreconditionError(
+                    f"student {prior_from!r} has fitted no GMM yet ({source.teacher.episodes} "
+                    "episodes); its prior would be empty"
+                )
+            origin = f"student:{prior_from}"
+        elif prior is not None:
+            origin = "uploaded"
+        if needs_prior(spec.algorithm) and prior is None:
+            raise ValueError(
+                f"teacher {spec.algorithm!r} needs a prior: take it from another student of "
+                "the classroom (from_student) or upload one"
+            )
+        teacher = _build_teacher(classroom, spec, prior)
+        with self._lock:
+            if classroom_id not in self._students:
+                raise NotFoundError(f"classroom {classroom_id!r} was deleted")
+            if student_id in self._students[classroom_id]:
+                raise AlreadyExistsError(
+                    f"student {student_id!r} already exists in classroom {classroom_id!r}"
+                )
+            if sum(len(s) for s in self._students.values()) >= self.limits.max_students:
+                raise ResourceExhaustedError(
+                    f"the service holds its maximum of {self.limits.max_students} students"
+                )
+            key = self._next_key
+            row = StudentRow(
+                key,
+                classroom_id,
+                student_id,
+                {
+                    "algorithm": spec.algorithm,
+                    "seed": spec.seed,
+                    "hyperparameters": spec.hyperparameters,
+                    "prior_origin": origin,
+                },
+                prior,
+            )
+            self._wait(self.store.submit(Store.ops_put_student(row)))
+            self._next_key += 1
+            student = _Student(
+                key,
+                classroom,
+                student_id,
+                spec,
+                origin,
+                teacher,
+                self.limits.recent_kept,
+            )
+            self._students[classroom_id][student_id] = student
+            with student.lock:
+                return student.info()
+
+    def get_student(self, classroom_id: str, student_id: str) -> StudentInfo:
+        student = self._student(classroom_id, student_id)
+        with student.lock:
+            return student.info()
+
+    # -- tasks and episodes ------------------------------------------------------------
+
+    def sample_task(self, classroom_id: str, student_id: str) -> IssuedTask:
+        self._check_usable()
+        student = self._student(classroom_id, student_id)
+        with student.lock:
+            self._check_alive(student)
+            self._check_room(student)
+            task, op = student.issue()
+            ticket = self._submit(student, [op])
+        self._wait(ticket)
+        return task
+
+    def report_episode(
+        self,
+        classroom_id: str,
+        student_id: str,
+        task_id: str,
+        reward: float,
+        task: Sequence[float] | None = None,
+        next_task: bool = False,
+    ) -> ReportAck:
+        """Apply one episode (once per task id) and optionally issue the next task."""
+        self._check_usable()
+        student = self._student(classroom_id, student_id)
+        n = self._task_number(student, task_id)
+        if isinstance(reward, bool) or not isinstance(reward, int | float):
+            raise ValueError(f"reward must be a number, got {type(reward).__name__}")
+        if not math.isfinite(reward):
+            raise ValueError(f"reward must be finite, got {reward} (for task {task_id})")
+        with student.lock:
+            self._check_alive(student)
+            if n not in student.outstanding:
+                if n >= student.next_n:
+                    raise NotFoundError(
+                        f"task {task_id} was never issued to student {student_id!r}"
+                    )
+                # A retry of a report already applied: acknowledge once it is durable.
+                ticket = student.last_ticket
+                answered = student.answers.get(n)
+                nxt = None
+                if next_task and answered is not None and answered in student.outstanding:
+                    nxt = IssuedTask(
+                        task_id_of(student, answered), student.outstanding[answered].copy()
+                    )
+                ack = ReportAck(True, student.teacher.episodes, False, nxt)
+            else:
+                if task is not None:
+                    _check_same_task(student, task_id, student.outstanding[n], task)
+                if next_task:
+                    self._check_room(student, reporting=True)
+                answer = student.next_n if next_task else None
+                changed, op = student.apply_report(n, float(reward), answer)
+                ops = [op]
+                nxt = None
+                if answer is not None:
+                    nxt, issue_op = student.issue()
+                    ops.append(issue_op)
+                    student.remember_answer(n, answer)
+                student.since_snapshot += len(ops)
+                if changed or student.since_snapshot >= self.limits.snapshot_every:
+                    ops.append(student.snapshot_op())
+                ticket = self._submit(student, ops)
+                ack = ReportAck(False, student.teacher.episodes, changed, nxt)
+                if changed:
+                    student.changed.notify_all()
+        if ticket is not None:
+            self._wait(ticket)
+        return ack
+
+    def open_student(self, classroom_id: str, student_id: str) -> None:
+        """Check that a student exists (the start of an episode stream)."""
+        self._check_usable()
+        self._student(classroom_id, student_id)
+
+    # -- curriculum ----------------------------------------------------------------------
+
+    def curriculum(
+        self, classroom_id: str, student_id: str, recent_limit: int = 0
+    ) -> CurriculumView:
+        student = self._student(classroom_id, student_id)
+        with student.lock:
+            return self._view(student, recent_limit)
+
+    def export_prior(self, classroom_id: str, student_id: str) -> dict[str, Any]:
+        student = self._student(classroom_id, student_id)
+        with student.lock:
+            try:
+                return student.teacher.export_prior()
+            except ValueError as error:
+                raise FailedPreconditionError(str(error)) from None
+
+    def wait_for_change(
+        self,
+        classroom_id: str,
+        student_id: str,
+        after_version: int,
+        timeout: float,
+        recent_limit: int = 0,
+    ) -> CurriculumView | None:
+        """The curriculum once its version exceeds ``after_version``; None on timeout."""
+        student = self._student(classroom_id, student_id)
+        with student.changed:
+            student.changed.wait_for(
+                lambda: student.version > after_version or student.deleted or self._closed,
+                timeout,
+            )
+            self._check_alive(student)
+            if student.version > after_version:
+                return self._view(student, recent_limit)
+            return None
+
+    def _view(self, student: _Student, recent_limit: int) -> CurriculumView:
+        limit = max(0, min(int(recent_limit), self.limits.recent_kept))
+        recent = list(student.recent)[-limit:] if limit else []
+        dim = student.classroom.dim
+        return CurriculumView(
+            student.classroom.classroom_id,
+            student.student_id,
+            student.teacher.curriculum_state(),
+            np.array([t for t, _ in recent], dtype=np.float64).reshape(len(recent), dim),
+            np.array([r for _, r in recent], dtype=np.float64),
+            student.next_n,
+            student.version,
+        )
+
+    # -- life cycle ----------------------------------------------------------------------
+
+    @property
+    def failed(self) -> str | None:
+        """Why the registry stopped accepting writes (a store failure), or None."""
+        return self._failed
+
+    def close(self) -> None:
+        """Refuse new work, wake watchers, commit what is queued and close the store."""
+        self._closed = True
+        for students in list(self._students.values()):
+            for student in list(students.values()):
+                with student.lock:
+                    student.changed.notify_all()
+        self.store.close()
+
+    # -- helpers -------------------------------------------------------------------------
+
+    def _classroom(self, classroom_id: str) -> ClassroomSpec:
+        try:
+            return self._classrooms[classroom_id]
+        except (KeyError, TypeError):
+            raise NotFoundError(f"no classroom {classroom_id!r}") from None
+
+    def _student(self, classroom_id: str, student_id: str) -> _Student:
+        self._classroom(classroom_id)
+        try:
+            return self._students[classroom_id][student_id]
+        except (KeyError, TypeError):
+            raise NotFoundError(
+                f"no student {student_id!r} in classroom {classroom_id!r}"
+            ) from None
+
+    def _task_number(self, student: _Student, task_id: str) -> int:
+        match = _TASK_ID.match(task_id) if isinstance(task_id, str) else None
+        if match is None:
+            raise ValueError(f"malformed task id {task_id!r} (expected e.g. 't3.17')")
+        if int(match.group(1)) != student.key:
+            raise NotFoundError(
+                f"task {task_id} was not issued to student {student.student_id!r} of "
+                f"classroom {student.classroom.classroom_id!r}"
+            )
+        return int(match.group(2))
+
+    def _check_room(self, student: _Student, reporting: bool = False) -> None:
+        held = len(student.outstanding) - (1 if reporting else 0)
+        if held >= self.limits.max_outstanding_tasks:
+            raise ResourceExhaustedError(
+                f"student {student.student_id!r} holds {held} tasks it has not reported "
+                f"(the limit is {self.limits.max_outstanding_tasks}); report them first"
+            )
+
+    def _check_alive(self, student: _Student) -> None:
+        if student.deleted:
+            raise NotFoundError(f"classroom {student.classroom.classroom_id!r} was deleted")
+        if self._closed:
+            raise UnavailableError("the teacher service is shutting down")
+
+    def _check_usable(self) -> None:
+        if self._closed:
+            raise UnavailableError("the teacher service is shutting down")
+        if self._failed is not None:
+            raise UnavailableError(f"the teacher service lost its store: {self._failed}")
+
+    def _submit(self, student: _Student, ops: list[Op]) -> Ticket:
+        ticket = self.store.submit(ops)
+        student.last_ticket = ticket
+        return ticket
+
+    def _wait(self, ticket: Ticket) -> None:
+        try:
+            ticket.wait(self.limits.commit_timeout_s)
+        except StoreError as error:
+            # Memory is now ahead of the file: stop acknowledging anything.
+            self._failed = str(error)
+            raise
+
+
+def task_id_of(student: _Student, n: int) -> str:
+    return task_id(student.key, n)
+
+
+def _check_same_task(
+    student: _Student, task_id: str, issued: np.ndarray, reported: Sequence[float]
+) -> None:
+    space = student.teacher.space
+    checked = space.validate_task(reported)  # names wrong dimensions / out-of-box values
+    if not np.allclose(checked, issued, rtol=1e-9, atol=1e-12):
+        raise ValueError(
+            f"task {task_id} was issued as {issued.tolist()}, but the report says it ran "
+            f"{list(reported)}"
+        )
+
+
+def _checked_classroom(spec: ClassroomSpec, max_dimensions: int) -> ClassroomSpec:
+    if len(spec.low) > max_dimensions:
+        raise ValueError(
+            f"a task space has at most {max_dimensions} dimensions, got {len(spec.low)}"
+        )
+    space = TaskSpace.from_bounds(spec.low, spec.high)
+    reward_range = RewardRange.from_pair(spec.reward_range)
+    names = tuple(spec.names) or tuple(f"x{i}" for i in range(space.dim))
+    if len(names) != space.dim:
+        raise ValueError(f"task space has {space.dim} dimensions but {len(names)} names")
+    if len(set(names)) != len(names):
+        raise ValueError(f"task dimension names must be distinct, got {list(names)}")
+    for name in names:
+        if not name or len(name) > 128:
+            raise ValueError(f"task dimension names need 1 to 128 characters, got {name!r}")
+    return ClassroomSpec(
+        spec.classroom_id,
+        names,
+        tuple(space.low.tolist()),
+        tuple(space.high.tolist()),
+        (reward_range.low, reward_range.high),
+    )
+
+
+def _build_teacher(
+    classroom: ClassroomSpec, spec: TeacherSpec, prior: dict[str, Any] | None
+) -> Teacher:
+    try:
+        return make_teacher(
+            spec.algorithm,
+            classroom.low,
+            classroom.high,
+            spec.seed,
+            classroom.reward_range,
+            prior=prior,
+            **spec.hyperparameters,
+        )
+    except TypeError as error:  # e.g. a vector given for a number
+        raise ValueError(f"invalid hyperparameters for {spec.algorithm!r}: {error}") from None

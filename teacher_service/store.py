@@ -1,0 +1,362 @@
+"""Durability of the teacher service: one SQLite file, an event log and snapshots.
+
+What is stored (schema version 1):
+
+- ``classrooms``: id and spec (JSON: names, low, high, reward_range).
+- ``students``: a never-reused integer key, ids, the teacher spec and the prior it was
+  built with (JSON), so that a restart rebuilds exactly the same teacher.
+- ``events``: per student, an ordered log (``seq`` = 1, 2, ...) of *issue* events (task
+  number, task values) and *report* events (task number, task, return, and the number of
+  the task issued in the same step). ``sample_task`` advances the teacher's RNG, so a
+  restart must re-issue in order: replay calls ``sample_task`` for each issue (and checks
+  it reproduces the logged task) and ``update`` for each report.
+- ``snapshots``: the latest ``encode_state`` of each student's teacher (plus its
+  outstanding tasks), with the ``seq`` it covers. The registry writes one right after
+  every refit or curriculum advance, in the same transaction as the report that caused
+  it, so replay never re-runs a refit; and one every ``snapshot_every`` events.
+
+Writes go through a single writer thread that *group-commits*: it takes every pending
+write off its queue, runs them in one transaction (each under its own savepoint, so one
+bad write fails alone) and only then wakes their callers. A caller acknowledges nothing
+before :meth:`Ticket.wait` returns.
+
+Durability: WAL mode. With ``sync="normal"`` (the default) a committed transaction
+survives the process being killed (``kill -9``): it is in the WAL file, which the OS
+holds. Surviving power loss or a kernel crash needs ``sync="full"`` (an fsync per
+group commit).
+"""
+
+from __future__ import annotations
+
+import json
+import queue
+import sqlite3
+import threading
+from collections.abc import Iterator, Sequence
+from dataclasses import dataclass
+from typing import Any
+
+import numpy as np
+
+from teacher_service.errors import StoreError
+
+__all__ = [
+    "ISSUE",
+    "REPORT",
+    "SCHEMA_VERSION",
+    "SYNC_MODES",
+    "EventRow",
+    "Store",
+    "StudentRow",
+    "Ticket",
+]
+
+SCHEMA_VERSION = 1
+ISSUE = 0
+REPORT = 1
+SYNC_MODES = ("normal", "full")
+
+_SCHEMA = """
+CREATE TABLE IF NOT EXISTS meta (key TEXT PRIMARY KEY, value TEXT NOT NULL);
+CREATE TABLE IF NOT EXISTS classrooms (
+    classroom_id TEXT PRIMARY KEY,
+    spec TEXT NOT NULL
+);
+CREATE TABLE IF NOT EXISTS students (
+    student_key INTEGER PRIMARY KEY,
+    classroom_id TEXT NOT NULL,
+    student_id TEXT NOT NULL,
+    spec TEXT NOT NULL,
+    prior TEXT,
+    UNIQUE (classroom_id, student_id)
+);
+CREATE TABLE IF NOT EXISTS events (
+    student_key INTEGER NOT NULL,
+    seq INTEGER NOT NULL,
+    kind INTEGER NOT NULL,
+    task_n INTEGER NOT NULL,
+    task BLOB NOT NULL,
+    reward REAL,
+    next_n INTEGER,
+    PRIMARY KEY (student_key, seq)
+) WITHOUT ROWID;
+CREATE TABLE IF NOT EXISTS snapshots (
+    student_key INTEGER PRIMARY KEY,
+    seq INTEGER NOT NULL,
+    state BLOB NOT NULL
+);
+"""
+
+Op = tuple[str, Sequence[Any]]
+
+
+@dataclass(frozen=True)
+class StudentRow:
+    key: int
+    classroom_id: str
+    student_id: str
+    spec: dict[str, Any]
+    prior: dict[str, Any] | None
+
+
+@dataclass(frozen=True)
+class EventRow:
+    seq: int
+    kind: int
+    task_n: int
+    task: np.ndarray
+    reward: float | None
+    next_n: int | None
+
+
+class Ticket:
+    """A queued write; :meth:`wait` returns once it is committed, or raises."""
+
+    __slots__ = ("_done", "error", "ops")
+
+    def __init__(self, ops: list[Op]) -> None:
+        self.ops = ops
+        self.error: BaseException | None = None
+        self._done = threading.Event()
+
+    def wait(self, timeout: float | None = None) -> None:
+        if not self._done.wait(timeout):
+            raise StoreError(f"the store did not commit within {timeout} s")
+        if self.error is not None:
+            raise StoreError(f"the store could not commit: {self.error}") from self.error
+
+    def _finish(self, error: BaseException | None = None) -> None:
+        self.error = error
+        self._done.set()
+
+
+_CLOSE = object()
+
+
+class Store:
+    """The SQLite file (or ``":memory:"``) of one teacher service."""
+
+    def __init__(self, path: str = ":memory:", sync: str = "normal", max_batch: int = 4096):
+        if sync not in SYNC_MODES:
+            raise ValueError(f"sync must be one of {SYNC_MODES}, got {sync!r}")
+        self.path = path
+        self.sync = sync
+        self.max_batch = max_batch
+        try:
+            self._conn = sqlite3.connect(path, isolation_level=None, check_same_thread=False)
+            self._conn.execute("PRAGMA journal_mode=WAL")
+            self._conn.execute(f"PRAGMA synchronous={sync.upper()}")
+            self._conn.executescript(_SCHEMA)
+            self._check_schema()
+        except sqlite3.Error as error:
+            raise StoreError(f"cannot open the database {path!r}: {error}") from error
+        self._queue: queue.SimpleQueue[Any] = queue.SimpleQueue()
+        self._closed = False
+        self._writer = threading.Thread(target=self._write_loop, name="store-writer", daemon=True)
+        self._writer.start()
+
+    def _check_schema(self) -> None:
+        row = self._conn.execute("SELECT value FROM meta WHERE key='schema_version'").fetchone()
+        if row is None:
+            self._conn.execute(
+                "INSERT INTO meta VALUES ('schema_version', ?)", (str(SCHEMA_VERSION),)
+            )
+        elif int(row[0]) != SCHEMA_VERSION:
+            raise StoreError(
+                f"database {self.path!r} has schema version {row[0]}, "
+                f"this server reads version {SCHEMA_VERSION}"
+            )
+
+    # -- writing -------------------------------------------------------------------
+
+    def submit(self, ops: list[Op]) -> Ticket:
+        """Queue ``ops`` to run in order, atomically; the caller waits on the ticket."""
+        ticket = Ticket(ops)
+        if self._closed:
+            ticket._finish(StoreError("the store is closed"))
+        else:
+            self._queue.put(ticket)
+        return ticket
+
+    def write(self, ops: list[Op], timeout: float | None = None) -> None:
+        self.submit(ops).wait(timeout)
+
+    def _write_loop(self) -> None:
+        while True:
+            first = self._queue.get()
+            if first is _CLOSE:
+                return
+            batch: list[Ticket] = [first]
+            closing = False
+            while len(batch) < self.max_batch:
+                try:
+                    item = self._queue.get_nowait()
+                except queue.Empty:
+                    break
+                if item is _CLOSE:
+                    closing = True
+                    break
+                batch.append(item)
+            self._commit(batch)
+            if closing:
+                return
+
+    def _commit(self, batch: list[Ticket]) -> None:
+        conn = self._conn
+        errors: list[BaseException | None] = []
+        try:
+            conn.execute("BEGIN IMMEDIATE")
+            for ticket in batch:
+                conn.execute("SAVEPOINT w")
+                try:
+                    for sql, params in ticket.ops:
+                        conn.execute(sql, params)
+                except sqlite3.Error as error:
+                    conn.execute("ROLLBACK TO w")
+                    errors.append(error)
+                else:
+                    errors.append(None)
+                conn.execute("RELEASE w")
+            conn.execute("COMMIT")
+        except sqlite3.Error as error:
+            if conn.in_transaction:
+                conn.execute("ROLLBACK")
+            for ticket in batch:
+                ticket._finish(error)
+            return
+        for ticket, err in zip(batch, errors, strict=True):
+            ticket._finish(err)
+
+    def close(self) -> None:
+        """Commit everything queued, stop the writer and close the file."""
+        if self._closed:
+            return
+        self._closed = True
+        self._queue.put(_CLOSE)
+        self._writer.join()
+        # Anything submitted after the close marker raced with it: fail it explicitly.
+        while True:
+            try:
+                item = self._queue.get_nowait()
+            except queue.Empty:
+                break
+            if isinstance(item, Ticket):
+                item._finish(StoreError("the store is closed"))
+        self._conn.close()
+
+    # -- operations (to pass to submit) ----------------------------------------------
+
+    @staticmethod
+    def op_put_classroom(classroom_id: str, spec: dict[str, Any]) -> Op:
+        return ("INSERT INTO classrooms VALUES (?, ?)", (classroom_id, json.dumps(spec)))
+
+    @staticmethod
+    def ops_delete_classroom(classroom_id: str) -> list[Op]:
+        keys = "SELECT student_key FROM students WHERE classroom_id = ?"
+        return [
+            (f"DELETE FROM events WHERE student_key IN ({keys})", (classroom_id,)),
+            (f"DELETE FROM snapshots WHERE student_key IN ({keys})", (classroom_id,)),
+            ("DELETE FROM students WHERE classroom_id = ?", (classroom_id,)),
+            ("DELETE FROM classrooms WHERE classroom_id = ?", (classroom_id,)),
+        ]
+
+    @staticmethod
+    def ops_put_student(row: StudentRow) -> list[Op]:
+        prior = None if row.prior is None else json.dumps(row.prior)
+        return [
+            (
+                "INSERT INTO students VALUES (?, ?, ?, ?, ?)",
+                (row.key, row.classroom_id, row.student_id, json.dumps(row.spec), prior),
+            ),
+            (
+                "INSERT INTO meta VALUES ('next_student_key', ?) "
+                "ON CONFLICT (key) DO UPDATE SET value = excluded.value",
+                (str(row.key + 1),),
+            ),
+        ]
+
+    @staticmethod
+    def op_issue(key: int, seq: int, task_n: int, task: np.ndarray) -> Op:
+        return (
+            "INSERT INTO events VALUES (?, ?, ?, ?, ?, NULL, NULL)",
+            (key, seq, ISSUE, task_n, task.astype(np.float64).tobytes()),
+        )
+
+    @staticmethod
+    def op_report(
+        key: int, seq: int, task_n: int, task: np.ndarray, reward: float, next_n: int | None
+    ) -> Op:
+        return (
+            "INSERT INTO events VALUES (?, ?, ?, ?, ?, ?, ?)",
+            (key, seq, REPORT, task_n, task.astype(np.float64).tobytes(), reward, next_n),
+        )
+
+    @staticmethod
+    def op_snapshot(key: int, seq: int, state: bytes) -> Op:
+        return ("INSERT OR REPLACE INTO snapshots VALUES (?, ?, ?)", (key, seq, state))
+
+    # -- reading (at start-up, before any write) -------------------------------------
+
+    def next_student_key(self) -> int:
+        row = self._conn.execute("SELECT value FROM meta WHERE key='next_student_key'").fetchone()
+        return 1 if row is None else int(row[0])
+
+    def classrooms(self) -> list[tuple[str, dict[str, Any]]]:
+        rows = self._conn.execute("SELECT classroom_id, spec FROM classrooms ORDER BY 1")
+        return [(cid, json.loads(spec)) for cid, spec in rows]
+
+    def students(self) -> list[StudentRow]:
+        rows = self._conn.execute(
+            "SELECT student_key, classroom_id, student_id, spec, prior FROM students ORDER BY 1"
+        )
+        return [
+            StudentRow(
+                key, cid, sid, json.loads(spec), None if prior is None else json.loads(prior)
+            )
+            for key, cid, sid, spec, prior in rows
+        ]
+
+    def snapshot(self, key: int) -> tuple[int, bytes] | None:
+        row = self._conn.execute(
+            "SELECT seq, state FROM snapshots WHERE student_key = ?", (key,)
+        ).fetchone()
+        return None if row is None else (int(row[0]), bytes(row[1]))
+
+    def events_after(self, key: int, seq: int) -> Iterator[EventRow]:
+        rows = self._conn.execute(
+            "SELECT seq, kind, task_n, task, reward, next_n FROM events "
+            "WHERE student_key = ? AND seq > ? ORDER BY seq",
+            (key, seq),
+        )
+        for row in rows:
+            yield _event(row)
+
+    def last_reports(self, key: int, limit: int) -> list[EventRow]:
+        """The ``limit`` latest report events of a student, oldest first."""
+        rows = self._conn.execute(
+            "SELECT seq, kind, task_n, task, reward, next_n FROM events "
+            "WHERE student_key = ? AND kind = ? ORDER BY seq DESC LIMIT ?",
+            (key, REPORT, limit),
+        ).fetchall()
+        return [_event(row) for row in reversed(rows)]
+
+    def last_seq(self, key: int) -> int:
+        row = self._conn.execute(
+            "SELECT MAX(seq) FROM events WHERE student_key = ?", (key,)
+        ).fetchone()
+        return 0 if row[0] is None else int(row[0])
+
+    def integrity_check(self) -> str:
+        return str(self._conn.execute("PRAGMA integrity_check").fetchone()[0])
+
+
+def _event(row: tuple[Any, ...]) -> EventRow:
+    seq, kind, task_n, task, reward, next_n = row
+    return EventRow(
+        int(seq),
+        int(kind),
+        int(task_n),
+        np.frombuffer(task, dtype=np.float64).copy(),
+        None if reward is None else float(reward),
+        None if next_n is None else int(next_n),
+    )
