@@ -13,6 +13,8 @@ import pytest
 from gymnasium.envs.box2d import bipedal_walker as stock
 from gymnasium.envs.box2d.bipedal_walker import BipedalWalker, BipedalWalkerHeuristics
 from gymnasium.utils.env_checker import check_env
+from hypothesis import given, settings
+from hypothesis import strategies as st
 from PIL import Image
 
 import student_worker.envs as envs
@@ -136,6 +138,35 @@ def test_track_layout_follows_the_task(height: float, spacing: float) -> None:
         assert np.std(h) / STEP == pytest.approx(0.1, abs=0.05)
     assert set(env.terrain_y) == {env.track_spec.terrain_height}  # flat ground
     assert len(env.terrain_x) == 200
+
+
+_ONE_ENV = StumpTracks()
+
+
+@settings(max_examples=40, deadline=None)
+@given(
+    height=st.floats(0.0, 3.0),
+    spacing=st.floats(0.0, 6.0),
+    seed=st.integers(0, 2**32 - 1),
+)
+def test_any_task_in_the_box_builds_a_valid_track(height: float, spacing: float, seed: int) -> None:
+    obs, info = _ONE_ENV.reset(
+        seed=seed, options={"stump_height": height, "stump_spacing": spacing}
+    )
+    assert obs in _ONE_ENV.observation_space
+    assert info == {"stump_height": height, "stump_spacing": spacing}
+    x = _ONE_ENV.stump_x
+    assert len(x) >= 1 and x[-1] + STEP <= _ONE_ENV.track_spec.end_x + 1e-9
+    assert np.all(np.diff(x) >= STEP + 0.01 - 1e-9)
+    assert np.all(_ONE_ENV.stump_heights >= 0.05 * STEP - 1e-12)
+
+
+@given(
+    height=st.one_of(st.floats(max_value=-1e-9), st.floats(min_value=3.0 + 1e-9), st.just(math.nan))
+)
+def test_any_height_outside_the_box_is_rejected(height: float) -> None:
+    with pytest.raises(ValueError, match="stump_height"):
+        _ONE_ENV.set_task(height, 1.0)
 
 
 def test_same_seed_and_task_give_the_same_track_and_episode() -> None:
@@ -340,3 +371,16 @@ def test_gif_helper_writes_several_frames(tmp_path) -> None:
     with Image.open(path) as image:
         assert image.format == "GIF" and image.size == (600, 400)
         assert image.n_frames == 4  # the reset frame, then steps 4, 8 and 12
+
+
+# -------------------------------------------------------------------------- benchmark
+
+
+def test_speed_benchmark_runs_and_prints_a_ratio_table(capsys: pytest.CaptureFixture[str]) -> None:
+    # Smoke test only (tiny run); the numbers come from `python benchmarks/walker_env_speed.py`.
+    from benchmarks import walker_env_speed
+
+    assert walker_env_speed.main(["--rounds", "1", "--steps", "30"]) == 0
+    table = capsys.readouterr().out
+    assert "BipedalWalker-v3" in table and "1.00x" in table
+    assert table.count("StumpTracks-v0") == 6  # 2 walkers x 3 tasks
