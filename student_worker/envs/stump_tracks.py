@@ -100,7 +100,7 @@ class StumpTracks(BipedalWalker):
         self.fixtures = make_fixtures(self.walker_spec, self.track_spec)
         self.stump_height, self.stump_spacing = task
         self._zero_action = np.zeros(4, dtype=np.float32)
-        # Per joint: (motor speed at full action, max torque); hip, knee, hip, knee.
+        # Motor speed at full action per joint, in action order: hip, knee, hip, knee.
         w = self.walker_spec
         self._joint_speeds = (w.speed_hip, w.speed_knee, w.speed_hip, w.speed_knee)
         # Lidar end points relative to the hull, fixed: rays fan from straight down forward.
