@@ -15,13 +15,18 @@ __all__ = [
     "ResourceExhaustedError",
     "ServiceError",
     "StoreError",
+    "UnauthenticatedError",
     "UnavailableError",
+    "error_for",
     "status_for",
 ]
 
 
 class ServiceError(Exception):
     """Base class of the service's domain errors; ``str(error)`` is for a person."""
+
+    code: grpc.StatusCode | None = None
+    """On the client side, the status code the server answered with."""
 
 
 class NotFoundError(ServiceError):
@@ -42,6 +47,10 @@ class ResourceExhaustedError(ServiceError):
 
 class UnavailableError(ServiceError):
     """The service is shutting down or lost its store; retry elsewhere or later."""
+
+
+class UnauthenticatedError(ServiceError):
+    """The call lacked the service's bearer token (client side only)."""
 
 
 class StoreError(ServiceError):
@@ -66,3 +75,24 @@ def status_for(error: BaseException) -> tuple[grpc.StatusCode, str]:
         if isinstance(error, kind):
             return code, str(error) or kind.__name__
     return grpc.StatusCode.INTERNAL, f"internal error ({type(error).__name__}): {error}"
+
+
+def error_for(code: grpc.StatusCode, details: str) -> Exception:
+    """The client-side exception for a status: the inverse of :func:`status_for`.
+
+    INVALID_ARGUMENT becomes ``ValueError``, as it was raised on the server; codes with no
+    domain meaning become a :class:`ServiceError` whose ``code`` attribute holds them.
+    """
+    if code == grpc.StatusCode.INVALID_ARGUMENT:
+        return ValueError(details)
+    kinds: dict[grpc.StatusCode, type[ServiceError]] = {
+        grpc.StatusCode.NOT_FOUND: NotFoundError,
+        grpc.StatusCode.ALREADY_EXISTS: AlreadyExistsError,
+        grpc.StatusCode.FAILED_PRECONDITION: FailedPreconditionError,
+        grpc.StatusCode.RESOURCE_EXHAUSTED: ResourceExhaustedError,
+        grpc.StatusCode.UNAVAILABLE: UnavailableError,
+        grpc.StatusCode.UNAUTHENTICATED: UnauthenticatedError,
+    }
+    error = kinds.get(code, ServiceError)(f"{code.name}: {details}")
+    error.code = code
+    return error

@@ -186,6 +186,8 @@ def _method_handler(
         def streaming(raw: Any, context: grpc.ServicerContext) -> Iterator[Any]:
             try:
                 yield from behaviour(request_of(raw), context)
+            except grpc.RpcError:
+                return  # the client cancelled or went away while we read its stream
             except Exception as error:
                 _abort(context, name, error)
 

@@ -17,17 +17,20 @@ __all__ = ["limit_threads"]
 _ENV_VARS = ("OMP_NUM_THREADS", "OPENBLAS_NUM_THREADS", "MKL_NUM_THREADS")
 
 
-def limit_threads(num_threads: int = 1) -> None:
+def limit_threads(num_threads: int = 1, include_torch: bool = True) -> None:
     """Cap numpy/scipy/scikit-learn BLAS + OpenMP pools and torch at ``num_threads``.
 
     Also exports the usual environment variables so that child processes started
-    afterwards (multiprocessing, Ray workers) inherit the same limit.
+    afterwards (multiprocessing, Ray workers) inherit the same limit. Processes that never
+    use torch (the teacher service) pass ``include_torch=False`` to skip its ~2 s import.
     """
     if num_threads < 1:
         raise ValueError(f"num_threads must be >= 1, got {num_threads}")
     for name in _ENV_VARS:
         os.environ[name] = str(num_threads)
     threadpool_limits(limits=num_threads)
+    if not include_torch:
+        return
     try:
         import torch
     except ImportError:  # torch is a dependency, but the teachers never need it

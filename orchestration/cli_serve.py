@@ -1,0 +1,102 @@
+"""``classroom serve``: run the teacher service until SIGTERM/SIGINT.
+
+On SIGTERM the health status turns NOT_SERVING, new calls are refused, running calls get
+``--grace`` seconds to finish, everything acknowledged is already committed, the store is
+closed and the process exits 0.
+"""
+
+from __future__ import annotations
+
+import argparse
+import logging
+import signal
+import sys
+import threading
+from pathlib import Path
+from typing import Any
+
+__all__ = ["register"]
+
+
+def register(subparsers: Any) -> None:
+    parser = subparsers.add_parser(
+        "serve",
+        help="run the teacher service (gRPC) that keeps one teacher per student",
+        description=(
+            "Serve classroom.v1.TeacherService. State lives in one SQLite file (WAL): every "
+            "acknowledged report is committed first, so after a crash or kill -9 a restart "
+            "continues every student exactly where it stopped."
+        ),
+    )
+    parser.add_argument(
+        "--db",
+        default="classroom.db",
+        help="SQLite file of the service (default: classroom.db; ':memory:' for throwaway)",
+    )
+    parser.add_argument(
+        "--address",
+        default="127.0.0.1:50051",
+        help="host:port to listen on (default: loopback only; port 0 picks a free port)",
+    )
+    parser.add_argument(
+        "--sync",
+        choices=("normal", "full"),
+        default="normal",
+        help="'normal' survives kill -9 of the server; 'full' also survives power loss "
+        "(an fsync per group commit)",
+    )
+    parser.add_argument("--token-file", help="require 'authorization: Bearer <token in file>'")
+    parser.add_argument("--tls-cert", help="PEM certificate chain: serve TLS")
+    parser.add_argument("--tls-key", help="PEM private key of --tls-cert")
+    parser.add_argument(
+        "--max-workers", type=int, default=512, help="concurrent calls/streams (default 512)"
+    )
+    parser.add_argument(
+        "--grace", type=float, default=5.0, help="seconds running calls get on shutdown"
+    )
+    parser.set_defaults(handler=run)
+
+
+def run(args: argparse.Namespace) -> int:
+    from teacher_service.threads import limit_threads
+
+    limit_threads(1, include_torch=False)
+    # One student's refit is pure-Python-heavy scikit-learn; a shorter GIL switch interval
+    # lets other students' requests in between its steps (see the benchmark).
+    sys.setswitchinterval(0.001)
+
+    from teacher_service.auth import read_token_file
+    from teacher_service.server import create_server
+
+    logging.basicConfig(level=logging.INFO, format="%(asctime)s %(name)s %(message)s")
+    if (args.tls_cert is None) != (args.tls_key is None):
+        raise ValueError("--tls-cert and --tls-key go together")
+    token = read_token_file(args.token_file) if args.token_file else None
+    tls_cert = Path(args.tls_cert).read_bytes() if args.tls_cert else None
+    tls_key = Path(args.tls_key).read_bytes() if args.tls_key else None
+    server, port = create_server(
+        args.address,
+        db=args.db,
+        sync=args.sync,
+        token=token,
+        tls_cert=tls_cert,
+        tls_key=tls_key,
+        max_workers=args.max_workers,
+    )
+    stop = threading.Event()
+
+    def on_signal(signum: int, frame: object) -> None:
+        stop.set()
+
+    signal.signal(signal.SIGTERM, on_signal)
+    signal.signal(signal.SIGINT, on_signal)
+    server.start()
+    host = args.address.rsplit(":", 1)[0]
+    scheme = "tls" if tls_cert else "plaintext"
+    print(f"serving on {host}:{port} ({scheme}, db={args.db})", flush=True)
+    while not stop.wait(0.5):
+        pass
+    print("shutting down: draining calls and closing the store", flush=True)
+    server.stop(args.grace)
+    print("stopped", flush=True)
+    return 0

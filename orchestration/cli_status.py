@@ -1,0 +1,173 @@
+"""``classroom status``: what a running teacher service holds, and the current curricula.
+
+classroom status                      # every classroom, its students and episodes
+classroom status walker               # the students of one classroom
+classroom status walker s0            # one student's curriculum (mixture, ALP, IN index)
+classroom status walker --plot c.png  # the Gaussians over the task space, per student
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+from typing import Any
+
+__all__ = ["register"]
+
+
+def register(subparsers: Any) -> None:
+    parser = subparsers.add_parser(
+        "status", help="show the classrooms, students and curricula of a teacher service"
+    )
+    parser.add_argument("classroom", nargs="?", help="one classroom")
+    parser.add_argument("student", nargs="?", help="one student of CLASSROOM")
+    parser.add_argument("--address", default="127.0.0.1:50051", help="the service's host:port")
+    parser.add_argument("--token-file", help="bearer token file (servers run with --token-file)")
+    parser.add_argument("--tls-ca", help="PEM root certificate: connect with TLS")
+    parser.add_argument("--timeout", type=float, default=10.0, help="deadline per call (s)")
+    parser.add_argument("--recent", type=int, default=200, help="recent tasks to show/draw")
+    parser.add_argument("--json", action="store_true", help="machine-readable output")
+    parser.add_argument(
+        "--plot",
+        metavar="FILE.png",
+        help="draw the current Gaussians (coloured by ALP) and recent tasks of CLASSROOM's "
+        "students (or of STUDENT)",
+    )
+    parser.set_defaults(handler=run)
+
+
+def run(args: argparse.Namespace) -> int:
+    from teacher_service.auth import read_token_file
+    from teacher_service.client import TeacherClient
+    from teacher_service.threads import limit_threads
+
+    limit_threads(1, include_torch=False)
+    if args.student and not args.classroom:
+        raise ValueError("give the classroom of the student")
+    if args.plot and not args.classroom:
+        raise ValueError("--plot needs a CLASSROOM (and optionally a STUDENT)")
+    token = read_token_file(args.token_file) if args.token_file else None
+    tls: bool | str = args.tls_ca or False
+    with TeacherClient(args.address, token=token, tls=tls, timeout=args.timeout) as client:
+        if args.classroom is None:
+            report: dict[str, Any] = {
+                "classrooms": [_classroom(c) for c in client.list_classrooms()]
+            }
+        else:
+            classroom = client.get_classroom(args.classroom)
+            report = _classroom(classroom)
+            ids = [args.student] if args.student else [s.student_id for s in classroom.students]
+            views = {sid: client.curriculum(args.classroom, sid, recent=args.recent) for sid in ids}
+            if args.student:
+                report["curriculum"] = _curriculum(views[args.student])
+            if args.plot:
+                _plot(args.plot, classroom, views)
+                report["plot"] = args.plot
+    if args.json:
+        print(json.dumps(report, indent=2))
+    else:
+        _print(report)
+    return 0
+
+
+def _classroom(info: Any) -> dict[str, Any]:
+    spec = info.spec
+    return {
+        "classroom": spec.classroom_id,
+        "task_space": {"names": list(spec.names), "low": list(spec.low), "high": list(spec.high)},
+        "reward_range": list(spec.reward_range),
+        "students": [
+            {
+                "student": s.student_id,
+                "algorithm": s.teacher.algorithm,
+                "seed": s.teacher.seed,
+                "episodes": s.episodes,
+                "tasks_issued": s.tasks_issued,
+                "outstanding_tasks": s.outstanding_tasks,
+                "prior": s.prior_origin,
+            }
+            for s in info.students
+        ],
+    }
+
+
+def _curriculum(view: Any) -> dict[str, Any]:
+    state = view.state
+    rewards = view.recent_rewards
+    return {
+        "algorithm": state.algorithm,
+        "episodes": state.episodes,
+        "fit_count": state.fit_count,
+        "random_ratio": state.random_ratio,
+        "in_index": state.in_index,
+        "in_length": state.in_length,
+        "version": view.version,
+        "recent_mean_return": float(rewards.mean()) if rewards.size else None,
+        "recent_episodes": int(rewards.size),
+        "extra": {k: (None if v != v else v) for k, v in state.extra.items()},
+        "gaussians": [
+            {"weight": g.weight, "mean": list(g.mean), "alp": g.alp, "source": g.source}
+            for g in state.gaussians
+        ],
+    }
+
+
+def _plot(path: str, classroom: Any, views: dict[str, Any]) -> None:
+    from orchestration.drawing import CurriculumPanel, save_curricula
+
+    spec = classroom.spec
+    panels = [
+        CurriculumPanel(
+            title=f"{spec.classroom_id}/{sid}: {v.state.algorithm}, {v.state.episodes} episodes",
+            gaussians=v.state.gaussians,
+            low=spec.low,
+            high=spec.high,
+            names=spec.names,
+            recent_tasks=v.recent_tasks,
+        )
+        for sid, v in views.items()
+    ]
+    save_curricula(path, panels)
+
+
+def _print(report: dict[str, Any]) -> None:
+    classrooms = report.get("classrooms", [report])
+    if not classrooms:
+        print("no classrooms")
+    for c in classrooms:
+        space = c["task_space"]
+        box = ", ".join(
+            f"{n} in [{lo:g}, {hi:g}]"
+            for n, lo, hi in zip(space["names"], space["low"], space["high"], strict=True)
+        )
+        print(f"classroom {c['classroom']}: {box}; rewards {c['reward_range']}")
+        print(
+            f"  {'student':<20} {'algorithm':<10} {'seed':>6} {'episodes':>9} {'issued':>9} "
+            f"{'open':>5}  prior"
+        )
+        for s in c["students"]:
+            print(
+                f"  {s['student']:<20} {s['algorithm']:<10} {s['seed']:>6} {s['episodes']:>9} "
+                f"{s['tasks_issued']:>9} {s['outstanding_tasks']:>5}  {s['prior'] or '-'}"
+            )
+    curriculum = report.get("curriculum")
+    if curriculum:
+        in_part = (
+            f", IN {curriculum['in_index']}/{curriculum['in_length']}"
+            if curriculum["in_index"] is not None
+            else ""
+        )
+        mean = curriculum["recent_mean_return"]
+        print(
+            f"curriculum: {curriculum['algorithm']}, {curriculum['episodes']} episodes, "
+            f"{curriculum['fit_count']} fits, random ratio {curriculum['random_ratio']:g}{in_part}"
+            + (f", recent mean return {mean:.1f}" if mean is not None else "")
+        )
+        for i, g in enumerate(curriculum["gaussians"]):
+            mean_txt = ", ".join(f"{x:.3g}" for x in g["mean"])
+            print(
+                f"  gaussian {i}: weight {g['weight']:.3f}  ALP {g['alp']:.4f}  "
+                f"mean ({mean_txt})  [{g['source']}]"
+            )
+    if "plot" in report:
+        print(f"plot written to {report['plot']}")
