@@ -1,0 +1,209 @@
+"""The store and the registry: group commit, restart from snapshot + log, idempotent reports."""
+
+from __future__ import annotations
+
+import sqlite3
+import threading
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+import pytest
+
+from teacher_service.errors import AlreadyExistsError, NotFoundError, StoreError
+from teacher_service.models import ClassroomSpec, TeacherSpec
+from teacher_service.registry import Limits, Registry
+from teacher_service.store import Store
+
+SPEC = ClassroomSpec("room", ("height", "spacing"), (0.0, 0.0), (3.0, 6.0), (0.0, 1.0))
+# Small fits so that refits (and snapshots) happen within a few dozen episodes.
+FAST_ALP_GMM = {"fit_rate": 20, "max_components": 3, "em_max_iter": 20}
+
+
+def reward_of(task: np.ndarray) -> float:
+    """A deterministic toy return: high near (1, 3)."""
+    return float(np.exp(-((task[0] - 1.0) ** 2) - 0.3 * (task[1] - 3.0) ** 2))
+
+
+def first_prior() -> dict[str, Any]:
+    registry = Registry(Store(":memory:"))
+    registry.create_classroom(SPEC)
+    registry.add_student("room", "first", TeacherSpec("alp-gmm", 5, FAST_ALP_GMM))
+    task = registry.sample_task("room", "first")
+    for _ in range(120):
+        ack = registry.report_episode(
+            "room", "first", task.task_id, reward_of(task.values), None, True
+        )
+        assert ack.next is not None
+        task = ack.next
+    prior = registry.export_prior("room", "first")
+    registry.close()
+    return prior
+
+
+STUDENTS: list[tuple[str, TeacherSpec, bool]] = [
+    ("alp", TeacherSpec("alp-gmm", 1, FAST_ALP_GMM), False),
+    ("rand", TeacherSpec("random", 2), False),
+    (
+        "oracle",
+        TeacherSpec("oracle", 3, {"window": 5, "n_steps": 4, "reward_threshold": 0.3}),
+        False,
+    ),
+    ("inr", TeacherSpec("in-r", 4, {"update_rate": 10, "reward_window": 5}), True),
+    ("again", TeacherSpec("again-t", 6, {"update_rate": 15, **FAST_ALP_GMM}), True),
+]
+
+
+def populate(registry: Registry, prior: dict[str, Any]) -> None:
+    registry.create_classroom(SPEC)
+    for sid, spec, with_prior in STUDENTS:
+        registry.add_student("room", sid, spec, prior=prior if with_prior else None)
+
+
+def script(registry: Registry, steps: range, log: list[Any]) -> None:
+    """A deterministic mix: several tasks outstanding, reports out of order, duplicates."""
+    for step in steps:
+        for sid, _, _ in STUDENTS:
+            a = registry.sample_task("room", sid)
+            b = registry.sample_task("room", sid)
+            ack = registry.report_episode("room", sid, b.task_id, reward_of(b.values), None, True)
+            registry.report_episode("room", sid, b.task_id, reward_of(b.values))  # a retry
+            registry.report_episode("room", sid, a.task_id, reward_of(a.values) + 0.01 * step)
+            assert ack.next is not None
+            c = ack.next
+            registry.report_episode("room", sid, c.task_id, reward_of(c.values))
+            log.append((sid, a.task_id, a.values.tolist(), b.values.tolist(), c.values.tolist()))
+
+
+def curricula(registry: Registry) -> list[Any]:
+    out = []
+    for sid, _, _ in STUDENTS:
+        view = registry.curriculum("room", sid, recent_limit=50)
+        out.append((view.state, view.version, view.tasks_issued, view.recent_rewards.tolist()))
+    return out
+
+
+@pytest.fixture(scope="module")
+def prior() -> dict[str, Any]:
+    return first_prior()
+
+
+def test_restart_continues_exactly_as_if_never_stopped(tmp_path: Path, prior: dict) -> None:
+    db = str(tmp_path / "service.db")
+    reference = Registry(Store(":memory:"))
+    populate(reference, prior)
+    expected: list[Any] = []
+    script(reference, range(40), expected)
+
+    live = Registry(Store(db), Limits(snapshot_every=37))
+    populate(live, prior)
+    got: list[Any] = []
+    script(live, range(17), got)
+    live.close()
+    for cut in (29, 40):  # two restarts, each mid-way between refits
+        live = Registry(Store(db), Limits(snapshot_every=37))
+        script(live, range(len(got) // len(STUDENTS), cut), got)
+        if cut != 40:
+            live.close()
+    assert got == expected
+    assert curricula(live) == curricula(reference)
+    live.close()
+    reference.close()
+
+
+def test_snapshots_follow_refits_and_replay_is_a_short_tail(tmp_path: Path) -> None:
+    db = tmp_path / "service.db"
+    registry = Registry(Store(str(db)), Limits(snapshot_every=10_000))
+    registry.create_classroom(SPEC)
+    registry.add_student("room", "alp", TeacherSpec("alp-gmm", 1, FAST_ALP_GMM))
+    task = registry.sample_task("room", "alp")
+    for _ in range(50):  # fits at 20 and 40 episodes
+        ack = registry.report_episode(
+            "room", "alp", task.task_id, reward_of(task.values), None, True
+        )
+        assert ack.next is not None
+        task = ack.next
+    registry.close()
+    with sqlite3.connect(db) as conn:
+        (snapshot_seq,) = conn.execute("SELECT seq FROM snapshots").fetchone()
+        (last_seq,) = conn.execute("SELECT MAX(seq) FROM events").fetchone()
+    # Snapshot right after the 40th report (+ its issue): replay covers 10 episodes only.
+    assert snapshot_seq == 2 * 40 + 1
+    assert last_seq - snapshot_seq == 2 * 10
+    restarted = Registry(Store(str(db)))
+    assert restarted.curriculum("room", "alp").state.fit_count == 2
+    restarted.close()
+
+
+def test_replay_that_diverges_from_the_log_is_refused(tmp_path: Path) -> None:
+    db = tmp_path / "service.db"
+    registry = Registry(Store(str(db)))
+    registry.create_classroom(SPEC)
+    registry.add_student("room", "r", TeacherSpec("random", 1))
+    for _ in range(3):
+        registry.sample_task("room", "r")
+    registry.close()
+    with sqlite3.connect(db) as conn:
+        conn.execute("UPDATE events SET task = ? WHERE seq = 2", (np.zeros(2).tobytes(),))
+    with pytest.raises(StoreError, match="diverged"):
+        Registry(Store(str(db)))
+
+
+def test_duplicate_reports_are_acknowledged_and_applied_once() -> None:
+    registry = Registry(Store(":memory:"))
+    registry.create_classroom(SPEC)
+    registry.add_student("room", "r", TeacherSpec("random", 1))
+    task = registry.sample_task("room", "r")
+    first = registry.report_episode("room", "r", task.task_id, 0.5, None, True)
+    again = registry.report_episode("room", "r", task.task_id, 0.9, None, True)
+    assert not first.duplicate and again.duplicate
+    assert first.episodes == again.episodes == 1
+    assert first.next is not None and again.next is not None
+    assert again.next.task_id == first.next.task_id  # the same answer, no new task
+    assert registry.get_student("room", "r").tasks_issued == 2
+    with pytest.raises(NotFoundError, match="never issued"):
+        registry.report_episode("room", "r", "t1.99", 0.5)
+    registry.close()
+
+
+def test_group_commit_serves_many_threads_and_a_bad_write_fails_alone(tmp_path: Path) -> None:
+    store = Store(str(tmp_path / "s.db"))
+    store.write([Store.op_put_classroom("a", {"x": 1})])
+
+    def writer(i: int) -> None:
+        for j in range(50):
+            store.write([Store.op_issue(i, j + 1, j, np.array([0.5, 1.0]))])
+
+    threads = [threading.Thread(target=writer, args=(i,)) for i in range(8)]
+    bad = store.submit([Store.op_put_classroom("a", {"x": 2})])  # duplicate key
+    for t in threads:
+        t.start()
+    for t in threads:
+        t.join()
+    with pytest.raises(StoreError, match="UNIQUE"):
+        bad.wait(5)
+    store.close()
+    with sqlite3.connect(tmp_path / "s.db") as conn:
+        assert conn.execute("SELECT COUNT(*) FROM events").fetchone() == (400,)
+        assert conn.execute("SELECT spec FROM classrooms").fetchall() == [('{"x": 1}',)]
+
+
+def test_delete_removes_everything_and_ids_stay_unique(tmp_path: Path) -> None:
+    db = tmp_path / "service.db"
+    registry = Registry(Store(str(db)))
+    registry.create_classroom(SPEC)
+    registry.add_student("room", "r", TeacherSpec("random", 1))
+    old = registry.sample_task("room", "r")
+    with pytest.raises(AlreadyExistsError):
+        registry.create_classroom(SPEC)
+    registry.delete_classroom("room")
+    registry.create_classroom(SPEC)
+    registry.add_student("room", "r", TeacherSpec("random", 1))
+    new = registry.sample_task("room", "r")
+    assert new.task_id != old.task_id  # a stale retry cannot hit the new student
+    with pytest.raises(NotFoundError):
+        registry.report_episode("room", "r", old.task_id, 0.1)
+    registry.close()
+    with sqlite3.connect(db) as conn:
+        assert conn.execute("SELECT COUNT(*) FROM events").fetchone() == (1,)
+        assert conn.execute("SELECT COUNT(*) FROM students").fetchone() == (1,)
