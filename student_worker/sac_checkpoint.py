@@ -1,0 +1,136 @@
+"""Checkpoints of a :class:`~student_worker.sac.SACAgent`: exact resume and fine-tuning.
+
+A checkpoint is a directory with two files:
+
+``agent.pt`` (``torch.save`` of plain data, loaded with ``weights_only=True``)
+    ``format``; ``config`` (every ``SACConfig`` field); ``obs_dim``, ``act_dim``,
+    ``action_low``, ``action_high``, ``seed``; the state dicts of the ``actor``, the
+    ``critic`` (both Q networks) and the ``critic_target``; ``log_alpha`` (when alpha is
+    tuned); the Adam states ``actor_optim``, ``critic_optim``, ``alpha_optim``; the torch
+    generator states ``torch_rng.update`` (policy noise of gradient steps) and
+    ``torch_rng.act`` (policy noise of exploration actions); the numpy bit-generator
+    states ``numpy_rng.sample`` (batch indices) and ``numpy_rng.explore`` (uniform random
+    actions); the counters ``env_steps``, ``grad_steps``, ``episode_steps`` and
+    ``buffer_added``.
+
+``buffer.npz`` (plain arrays, no pickle; see :meth:`ReplayBuffer.save`)
+    the replay buffer's filled rows, ring pointer, size and counters.
+
+Restoring both into a fresh agent (:func:`load_agent`) continues the run bit for bit: the
+same gradient steps, the same weights, the same actions (on the same device and thread
+count). ``buffer_added`` in ``agent.pt`` must match the buffer file, which catches a pair
+of files from two different saves.
+
+Fine-tuning (:func:`load_pretrained`) starts a *new* run from another run's weights, as
+the paper's "fine-tune" variants of IN and AGAIN re-use the preliminary run's policy: the
+actor, both critics and the target critics are copied; the replay buffer, the Adam
+moments, the counters (so the ``random_steps`` phase is run again unless the new config
+sets it to 0) and all random streams (from the new seed) start fresh. Fresh Adam moments
+because the new run's data distribution differs; the critics come along because a policy
+without its Q functions would be trained against random critics at first, undoing it.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import os
+from pathlib import Path
+from typing import Any
+
+import torch
+
+from student_worker.replay_buffer import ReplayBuffer
+from student_worker.sac import SACAgent
+from student_worker.sac_config import SACConfig
+
+__all__ = ["AGENT_FILE", "BUFFER_FILE", "load_agent", "load_pretrained", "save_agent"]
+
+AGENT_FILE = "agent.pt"
+BUFFER_FILE = "buffer.npz"
+
+
+def save_agent(
+    agent: SACAgent,
+    path: str | os.PathLike[str],
+    *,
+    include_buffer: bool = True,
+    compress: bool = True,
+) -> Path:
+    """Write a checkpoint directory (created if needed) and return its path.
+
+    ``include_buffer=False`` writes only ``agent.pt`` (enough for evaluation and
+    fine-tuning, not for an exact resume). Each file is written to a temporary name and
+    renamed, so a crash never leaves a half-written file under the final name.
+    """
+    path = Path(path)
+    path.mkdir(parents=True, exist_ok=True)
+    if include_buffer:
+        agent.buffer.save(path / BUFFER_FILE, compress=compress)
+    tmp = path / (AGENT_FILE + ".tmp")
+    torch.save(agent.state_dict(), tmp)
+    os.replace(tmp, path / AGENT_FILE)
+    return path
+
+
+def _read_state(path: Path) -> dict[str, Any]:
+    # On the CPU: load_state_dict copies into the parameters wherever they live, and
+    # generator states are CPU byte tensors on every device.
+    state: dict[str, Any] = torch.load(path / AGENT_FILE, map_location="cpu", weights_only=True)
+    return state
+
+
+def load_agent(path: str | os.PathLike[str], device: str | None = None) -> SACAgent:
+    """Rebuild the agent exactly as saved, replay buffer included (exact resume).
+
+    ``device`` overrides the saved ``config.device``; the random generator states only
+    transfer between devices of the same type.
+    """
+    path = Path(path)
+    state = _read_state(path)
+    config = SACConfig.from_dict(state["config"])
+    if device is not None:
+        config = dataclasses.replace(config, device=device)
+    agent = SACAgent(
+        state["obs_dim"],
+        state["act_dim"],
+        state["action_low"],
+        state["action_high"],
+        config,
+        seed=state["seed"],
+    )
+    agent.load_state_dict(state)
+    buffer = ReplayBuffer.load(path / BUFFER_FILE)
+    if buffer.added != state["counters"]["buffer_added"]:
+        raise ValueError(
+            f"{path}: buffer.npz holds {buffer.added} added transitions but agent.pt "
+            f"expects {state['counters']['buffer_added']}: files from different saves"
+        )
+    if (buffer.obs_dim, buffer.act_dim, buffer.capacity) != (
+        agent.obs_dim,
+        agent.act_dim,
+        config.buffer_size,
+    ):
+        raise ValueError(f"{path}: buffer shape does not match the agent")
+    agent.buffer = buffer
+    return agent
+
+
+def load_pretrained(
+    path: str | os.PathLike[str],
+    config: SACConfig | None = None,
+    seed: int = 0,
+) -> SACAgent:
+    """A new agent whose four networks start from a checkpoint's weights (fine-tuning).
+
+    ``config`` defaults to the checkpoint's own; its ``hidden_sizes`` must match the
+    saved networks. Buffer, optimiser moments, counters and random streams start fresh.
+    """
+    path = Path(path)
+    state = _read_state(path)
+    if config is None:
+        config = SACConfig.from_dict(state["config"])
+    agent = SACAgent(
+        state["obs_dim"], state["act_dim"], state["action_low"], state["action_high"], config, seed
+    )
+    agent.load_weights_from_state(state)
+    return agent
