@@ -49,6 +49,7 @@ from teacher_service.teachers import (
     encode_state,
     make_teacher,
     needs_prior,
+    teacher_hyperparameters,
 )
 from teacher_service.teachers.task_space import RewardRange, TaskSpace
 
@@ -167,7 +168,9 @@ class _Student:
             self.answers.popitem(last=False)
 
     def info(self) -> StudentInfo:
-        hyper = {k: v for k, v in self.teacher.hyperparameters().items() if v is not None}
+        # The factory's flat names (AGAIN nests its ALP-GMM's in hyperparameters()).
+        effective = {**teacher_hyperparameters(self.spec.algorithm), **self.spec.hyperparameters}
+        hyper = {k: v for k, v in effective.items() if v is not None}
         return StudentInfo(
             self.classroom.classroom_id,
             self.student_id,
