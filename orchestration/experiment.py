@@ -1,0 +1,412 @@
+"""Running an experiment: the run graph on Ray, against a teacher service, resumably.
+
+:func:`run_experiment` is what ``classroom run`` calls:
+
+1. write the resolved spec to ``OUT/experiment.toml`` (refusing a folder that holds a
+   different experiment);
+2. connect to Ray (``ray_address``; none: start a local Ray with ``num_cpus``) and to the
+   teacher service (``teacher``; none: start an embedded server whose SQLite store is
+   ``OUT/teacher.sqlite``); create the classroom unless it exists;
+3. mark the stages whose run folders show them finished as done (resume), then loop:
+   fill every free slot with the best ready stage (:class:`~orchestration.scheduler.
+   Scheduler`), add the run's student to the teacher service when it first starts
+   (second runs upload the first run's exported K/2 prior), start a
+   :class:`~student_worker.worker.StudentWorker` actor for it (Ray restarts a dead one
+   and retries the call, which resumes from the run folder), and collect what finished;
+4. write ``results.json`` and ``results.md``, stop what it started.
+
+The slots: ``floor(cluster CPUs / num_cpus per run)`` (and the same for GPUs), read
+from Ray on every round, so nodes that join a cluster are used at once.
+"""
+
+from __future__ import annotations
+
+import json
+import math
+import time
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any
+
+from orchestration.graph import Run, RunGraph, Stage, build_run_graph
+from orchestration.progress import Progress, Snapshot
+from orchestration.results import format_table, stage_done, stage_progress, summarise
+from orchestration.scheduler import Scheduler
+from orchestration.spec import FIRST_RUN, ExperimentSpec, spec_from_dict, spec_to_toml
+from orchestration.spec import spec_to_dict as _spec_dict
+from student_worker.learners import LearnerSpec, reward_range_of, task_space_of
+from student_worker.toy import ToyStudent
+from student_worker.worker import HALF, PRIOR, StageResult, StudentWorker, WorkerConfig
+
+__all__ = ["ExperimentOutcome", "RunOptions", "run_experiment"]
+
+
+@dataclass(frozen=True)
+class RunOptions:
+    """How to run an experiment (the command line's flags; not part of the spec)."""
+
+    out: Path
+    ray_address: str | None = None
+    """``None``: start a local Ray; ``"auto"``: join the cluster this machine belongs to."""
+    teacher: str | None = None
+    """``HOST:PORT`` of a teacher service; overrides the spec's; ``None``: the spec's."""
+    teacher_token: str | None = None
+    num_cpus: int | None = None
+    """CPUs of a local Ray (default: all of this machine's)."""
+    poll_s: float = 1.0
+    progress: Progress | None = None
+    reconnect_timeout_s: float = 300.0
+    max_slots: int | None = None
+    """Cap on concurrent runs (default: as many as the cluster's resources allow)."""
+
+
+@dataclass
+class ExperimentOutcome:
+    done: list[str]
+    failed: dict[str, str]
+    durations: dict[str, float] = field(default_factory=dict)
+    """Seconds per stage run by this call (the scheduler benchmark reads them)."""
+    makespan_s: float = 0.0
+    slots: int = 0
+    summary: dict[str, Any] = field(default_factory=dict)
+    table: str = ""
+
+    @property
+    def ok(self) -> bool:
+        return not self.failed
+
+
+def _check_out_folder(spec: ExperimentSpec, out: Path) -> None:
+    out.mkdir(parents=True, exist_ok=True)
+    path = out / "experiment.toml"
+    if path.exists():
+        import tomllib
+
+        existing = spec_from_dict(tomllib.loads(path.read_text()))
+        if _spec_dict(existing) != _spec_dict(spec):
+            raise ValueError(
+                f"{out} holds results of a different experiment (see {path}); "
+                "use another --out or remove it"
+            )
+    else:
+        path.write_text(spec_to_toml(spec))
+
+
+def estimate_cpu_hours(spec: ExperimentSpec, graph: RunGraph, steps_per_s: float) -> float:
+    """Budget units of the whole graph at ``steps_per_s`` per CPU-reserved run."""
+    units = sum(stage.cost for stage in graph.stages.values())
+    return units / steps_per_s / 3600.0 * spec.resources.num_cpus
+
+
+class _Teacher:
+    """The teacher service the runs use: an address, and a server if we started it."""
+
+    def __init__(self, spec: ExperimentSpec, options: RunOptions, bind_all: bool) -> None:
+        from teacher_service.client import TeacherClient
+
+        self.server: Any = None
+        address = options.teacher or spec.teacher or None
+        if address is None:
+            from teacher_service.server import create_server
+
+            host = "0.0.0.0" if bind_all else "127.0.0.1"
+            self.server, port = create_server(
+                f"{host}:0", db=str(options.out / "teacher.sqlite"), token=options.teacher_token
+            )
+            self.server.start()
+            advertised = "127.0.0.1"
+            if bind_all:
+                import ray
+
+                advertised = ray.util.get_node_ip_address()
+            address = f"{advertised}:{port}"
+        self.address: str = address
+        self.client = TeacherClient(address, token=options.teacher_token, timeout=60.0, retries=20)
+        self.client.wait_ready(timeout=60.0)
+
+    def close(self) -> None:
+        self.client.close()
+        if self.server is not None:
+            self.server.stop()
+
+
+def _classroom_id(spec: ExperimentSpec) -> str:
+    return spec.name
+
+
+def _ensure_classroom(teacher: _Teacher, spec: ExperimentSpec) -> None:
+    from teacher_service.errors import AlreadyExistsError
+
+    names, low, high = task_space_of(spec.student)
+    try:
+        teacher.client.create_classroom(
+            _classroom_id(spec), low, high, names, reward_range_of(spec.student)
+        )
+    except AlreadyExistsError:
+        info = teacher.client.get_classroom(_classroom_id(spec))
+        if tuple(info.spec.low) != tuple(low) or tuple(info.spec.high) != tuple(high):
+            raise ValueError(
+                f"the teacher service already has a classroom {spec.name!r} with another "
+                "task space; rename the experiment"
+            ) from None
+
+
+def _teacher_hyperparameters(spec: ExperimentSpec, run: Run) -> dict[str, Any]:
+    algorithm = run.condition.algorithm
+    values: dict[str, Any] = dict(spec.teacher_hyperparameters.get(algorithm, {}))
+    if algorithm == FIRST_RUN:
+        values.setdefault("rho", spec.first_run_rho)
+    if algorithm == "oracle" and spec.student == "toy":
+        # The toy's easy and hard corners depend on its per-seed grid layout.
+        _, low, high = task_space_of("toy")
+        easy, hard = ToyStudent(low, high, run.learner_seed, spec.toy).oracle_corners()
+        values.setdefault("easy_corner", easy.tolist())
+        values.setdefault("hard_corner", hard.tolist())
+        values.setdefault("reward_threshold", spec.toy.mastery_threshold / spec.toy.max_competence)
+    return values
+
+
+def _ensure_student(teacher: _Teacher, spec: ExperimentSpec, run: Run, out: Path) -> None:
+    from teacher_service.errors import AlreadyExistsError
+
+    prior = None
+    if run.prior_from is not None:
+        prior = json.loads((out / "runs" / run.prior_from / PRIOR).read_text())
+    try:
+        teacher.client.add_student(
+            _classroom_id(spec),
+            run.run_id,
+            run.condition.algorithm,
+            seed=run.teacher_seed,
+            hyperparameters=_teacher_hyperparameters(spec, run),
+            prior=prior,
+        )
+    except AlreadyExistsError:
+        info = teacher.client.get_student(_classroom_id(spec), run.run_id)
+        if (info.teacher.algorithm, info.teacher.seed) != (
+            run.condition.algorithm,
+            run.teacher_seed,
+        ):
+            raise ValueError(
+                f"student {run.run_id!r} exists in the teacher service with another teacher "
+                f"({info.teacher.algorithm}, seed {info.teacher.seed})"
+            ) from None
+
+
+def _worker_config(
+    spec: ExperimentSpec, run: Run, options: RunOptions, address: str
+) -> WorkerConfig:
+    out = options.out
+    threads = max(1, math.floor(spec.resources.num_cpus))
+    learner = LearnerSpec(
+        student=spec.student,
+        seed=run.learner_seed,
+        toy=spec.toy,
+        sac={**spec.sac, **({"device": "cuda"} if spec.resources.num_gpus > 0 else {})},
+        test_set=spec.test_set,
+        num_threads=threads,
+    )
+    milestone = spec.half if run.condition.algorithm == FIRST_RUN else None
+    return WorkerConfig(
+        run_dir=str(out / "runs" / run.run_id),
+        teacher_address=address,
+        classroom_id=_classroom_id(spec),
+        student_id=run.run_id,
+        learner=learner,
+        budget=run.budget,
+        eval_every=spec.eval_every,
+        checkpoint_every=spec.checkpoint_every,
+        init_from=str(out / "runs" / run.init_from / HALF) if run.init_from else None,
+        milestone_at=milestone,
+        num_threads=threads,
+        teacher_token=options.teacher_token,
+        reconnect_timeout_s=options.reconnect_timeout_s,
+        extra={"condition": run.condition.label, "seed_id": run.seed_id},
+    )
+
+
+def _write_run_json(out: Path, run: Run) -> None:
+    path = out / "runs" / run.run_id / "run.json"
+    if not path.exists():
+        path.parent.mkdir(parents=True, exist_ok=True)
+        path.write_text(
+            json.dumps(
+                {
+                    "run_id": run.run_id,
+                    "condition": run.condition.label,
+                    "seed_id": run.seed_id,
+                    "budget": run.budget,
+                    "teacher_seed": run.teacher_seed,
+                    "learner_seed": run.learner_seed,
+                    "prior_from": run.prior_from,
+                    "init_from": run.init_from,
+                },
+                indent=1,
+            )
+        )
+
+
+def _slots(spec: ExperimentSpec, options: RunOptions) -> int:
+    import ray
+
+    resources = ray.cluster_resources()
+    slots = int(resources.get("CPU", 0) // spec.resources.num_cpus + 1e-9)
+    if spec.resources.num_gpus > 0:
+        slots = min(slots, int(resources.get("GPU", 0) // spec.resources.num_gpus + 1e-9))
+    if options.max_slots is not None:
+        slots = min(slots, options.max_slots)
+    return max(1, slots)
+
+
+def run_experiment(spec: ExperimentSpec, options: RunOptions) -> ExperimentOutcome:
+    """Run (or resume) the whole experiment; see the module docstring."""
+    import ray
+
+    from teacher_service.threads import limit_threads
+
+    limit_threads(1)
+    out = options.out
+    _check_out_folder(spec, out)
+    graph = build_run_graph(spec)
+    progress = options.progress or Progress()
+
+    started_ray = False
+    if not ray.is_initialized():
+        if options.ray_address is None:
+            ray.init(num_cpus=options.num_cpus, include_dashboard=False, log_to_driver=True)
+        else:
+            ray.init(address=options.ray_address)
+        started_ray = True
+    multi_node = options.ray_address is not None or len(ray.nodes()) > 1
+    teacher = _Teacher(spec, options, bind_all=multi_node and not (options.teacher or spec.teacher))
+    try:
+        _ensure_classroom(teacher, spec)
+        return _drive(spec, graph, options, teacher, progress)
+    finally:
+        teacher.close()
+        if started_ray:
+            ray.shutdown()
+
+
+def _drive(
+    spec: ExperimentSpec,
+    graph: RunGraph,
+    options: RunOptions,
+    teacher: _Teacher,
+    progress: Progress,
+) -> ExperimentOutcome:
+    import ray
+
+    out = options.out
+    run_dir = {run_id: out / "runs" / run_id for run_id in graph.runs}
+    done = [k for k, s in graph.stages.items() if stage_done(run_dir[s.run_id], s)]
+    scheduler = Scheduler(graph, done=done)
+    if done:
+        progress.event(f"resuming: {len(done)} of {len(graph.stages)} stages already finished")
+    remote_worker = ray.remote(StudentWorker)
+    idle: list[Any] = []  # actors between runs; one per slot at most
+    running: dict[Any, tuple[str, Any, float]] = {}  # ref -> (stage key, actor, started)
+    durations: dict[str, float] = {}
+    total = float(sum(s.cost for s in graph.stages.values()))
+    scores: dict[str, float] = {}
+    start = time.monotonic()
+    slots = _slots(spec, options)
+
+    def used_now() -> float:
+        used = 0.0
+        for key, stage in graph.stages.items():
+            base = stage.stop_at - stage.cost
+            if key in scheduler.done:
+                used += stage.cost
+            elif key in scheduler.running:
+                used += max(0, min(stage.stop_at, stage_progress(run_dir[stage.run_id])) - base)
+        return used
+
+    def snapshot() -> Snapshot:
+        return Snapshot(
+            done=len(scheduler.done),
+            running=len(scheduler.running),
+            queued=len(scheduler.pending),
+            failed=len(scheduler.failed),
+            used=used_now(),
+            total=total,
+            unit=spec.unit,
+            scores=dict(scores),
+        )
+
+    def launch(stage: Stage) -> None:
+        run = graph.runs[stage.run_id]
+        _write_run_json(out, run)
+        _ensure_student(teacher, spec, run, out)
+        config = _worker_config(spec, run, options, teacher.address)
+        if idle:
+            actor = idle.pop()
+        else:
+            actor = remote_worker.options(
+                num_cpus=spec.resources.num_cpus,
+                num_gpus=spec.resources.num_gpus,
+                max_restarts=spec.max_restarts,
+                max_task_retries=spec.max_restarts,
+            ).remote(config.num_threads, spec.student != "toy")
+        ref = actor.run.remote(config, stage.stop_at)
+        running[ref] = (stage.key, actor, time.monotonic())
+
+    try:
+        while not scheduler.finished:
+            slots = _slots(spec, options)
+            for key in scheduler.take(slots - len(running)):
+                try:
+                    launch(graph.stages[key])
+                except Exception as error:  # e.g. the teacher refused the student
+                    skipped = scheduler.fail(key, f"{type(error).__name__}: {error}")
+                    progress.event(f"FAILED to start {key}: {error}")
+                    for k in skipped:
+                        progress.event(f"  skipped {k}")
+            if not running:
+                if scheduler.finished:
+                    break
+                raise RuntimeError("no stage can run: the run graph is stuck")
+            ready, _ = ray.wait(list(running), num_returns=1, timeout=options.poll_s)
+            for ref in ready:
+                key, actor, began = running.pop(ref)
+                try:
+                    result: StageResult = ray.get(ref)
+                except Exception as error:
+                    # The call raised, or the actor died more than max_restarts times;
+                    # either way this actor is not reused.
+                    ray.kill(actor, no_restart=True)
+                    skipped = scheduler.fail(key, f"{type(error).__name__}: {error}")
+                    progress.event(f"FAILED {key}: {str(error).splitlines()[0][:300]}")
+                    for k in skipped:
+                        progress.event(f"  skipped {k}")
+                else:
+                    scheduler.finish(key)
+                    idle.append(actor)
+                    durations[key] = time.monotonic() - began
+                    scores[graph.stages[key].run_id] = result.score
+                    extra = f", replayed {result.replayed}" if result.replayed else ""
+                    progress.event(
+                        f"done {key}: score {result.score:.1f}% after {result.used} "
+                        f"{spec.unit} ({result.wall_s:.1f} s{extra})"
+                    )
+            while len(idle) > max(0, slots - len(running)):
+                ray.kill(idle.pop(), no_restart=True)
+            progress.update(snapshot())
+    finally:
+        for actor in [a for _, a, _ in running.values()] + idle:
+            ray.kill(actor, no_restart=True)
+    makespan = time.monotonic() - start
+    progress.close(snapshot())
+    summary = summarise(spec, graph, out)
+    table = format_table(spec, summary)
+    (out / "results.json").write_text(json.dumps(summary, indent=1))
+    (out / "results.md").write_text(f"# {spec.name}\n\n{table}\n")
+    return ExperimentOutcome(
+        done=sorted(scheduler.done),
+        failed=dict(scheduler.failed),
+        durations=durations,
+        makespan_s=makespan,
+        slots=slots,
+        summary=summary,
+        table=table,
+    )

@@ -1,0 +1,168 @@
+"""The two-stage run graph of the AGAIN protocol (Sec. 4), one copy per seed.
+
+A *run* is one student with its own teacher (one student of the teacher service, one
+results folder). A *stage* is what the scheduler places on a CPU: a run trained from
+where it stands to a stop point. Per seed:
+
+- ``alp-gmm.sNN`` is the first run (ALP-GMM, rho = 10%). Its stage ``first`` trains it
+  to K/2, then checkpoints the learner (``half`` checkpoint) and exports its prior;
+  its stage ``rest`` continues the same student to K (only when ALP-GMM is a reported
+  condition).
+- every IN-*/AGAIN-* condition is a second run of K/2 that depends on ``first``: its
+  teacher gets the exported prior, its learner starts fresh or, for fine-tune, from the
+  ``half`` checkpoint;
+- Random and Oracle run K from the start.
+
+So the critical path of a seed is ``first`` (K/2) then one second run (K/2): K, the
+same length as a baseline. All seeding is derived here, once, from the experiment's one
+root seed (ARCHITECTURE.md rule 6).
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+
+from orchestration.spec import CONDITION_ORDER, FIRST_RUN, Condition, ExperimentSpec
+
+__all__ = ["Run", "RunGraph", "Stage", "build_run_graph", "seed_sequence"]
+
+FIRST, REST, SECOND, BASELINE = "first", "rest", "second", "baseline"
+
+
+@dataclass(frozen=True)
+class Run:
+    """One student: a teacher, a learner, a budget and a folder."""
+
+    run_id: str
+    """``"<condition slug>.s<seed id>"``, also the student id in the teacher service."""
+    seed_id: int
+    condition: Condition
+    budget: int
+    """Env steps (episodes for the toy) this run trains for in total."""
+    teacher_seed: int
+    learner_seed: int
+    """Seeds the learner (walker: env and torch; toy: reward noise and grid layout)."""
+    prior_from: str | None = None
+    """The first run whose K/2 prior this IN/AGAIN teacher distils."""
+    init_from: str | None = None
+    """Fine-tune: the first run whose K/2 learner checkpoint this run starts from."""
+    reported: bool = True
+    """False for a first run whose ALP-GMM condition is not in the experiment (stops at K/2)."""
+
+
+@dataclass(frozen=True)
+class Stage:
+    """A schedulable piece of work: train ``run_id`` until ``stop_at``."""
+
+    key: str
+    run_id: str
+    kind: str
+    """``"first"``, ``"rest"``, ``"second"`` or ``"baseline"``."""
+    stop_at: int
+    """Budget count at which the stage ends (K/2 for ``first``)."""
+    cost: int
+    """Budget units the stage trains: the scheduler's estimate of its length."""
+    depends_on: tuple[str, ...] = ()
+    milestone: bool = False
+    """At ``stop_at``: keep the learner's ``half`` checkpoint and export the prior."""
+
+
+@dataclass(frozen=True)
+class RunGraph:
+    runs: dict[str, Run]
+    stages: dict[str, Stage]
+
+    def dependents(self, key: str) -> list[str]:
+        return [s.key for s in self.stages.values() if key in s.depends_on]
+
+    def bottom_levels(self) -> dict[str, int]:
+        """Longest path (in cost) from the start of each stage to the end of the graph."""
+        levels: dict[str, int] = {}
+
+        def level(key: str) -> int:
+            if key not in levels:
+                below = [level(d) for d in self.dependents(key)]
+                levels[key] = self.stages[key].cost + max(below, default=0)
+            return levels[key]
+
+        for key in self.stages:
+            level(key)
+        return levels
+
+    def critical_path(self) -> int:
+        return max(self.bottom_levels().values(), default=0)
+
+
+def seed_sequence(root_seed: int, seed_id: int) -> np.random.SeedSequence:
+    """Seed id s of the experiment: the same as ``SeedSequence(root).spawn(s + 1)[s]``."""
+    return np.random.SeedSequence(root_seed, spawn_key=(seed_id,))
+
+
+def _int_seed(seq: np.random.SeedSequence) -> int:
+    return int(seq.generate_state(1, dtype=np.uint64)[0] >> np.uint64(1))
+
+
+def build_run_graph(spec: ExperimentSpec) -> RunGraph:
+    """Every run and stage of the experiment, in a stable order."""
+    runs: dict[str, Run] = {}
+    stages: dict[str, Stage] = {}
+    half, budget = spec.half, spec.budget
+    first_condition = Condition(FIRST_RUN)
+    for seed_id in spec.seeds:
+        # Child 0 is the seed's student (the toy's grid layout: every condition of a seed
+        # faces the same grid); child 1 + i belongs to condition i of Table 1, whether or
+        # not the experiment runs it, so adding a condition never changes the others.
+        student_seq, *condition_seqs = seed_sequence(spec.root_seed, seed_id).spawn(
+            1 + len(CONDITION_ORDER)
+        )
+        student_seed = _int_seed(student_seq)
+
+        def make_run(
+            condition: Condition,
+            run_budget: int,
+            reported: bool = True,
+            seed_id: int = seed_id,
+            seqs: list[np.random.SeedSequence] = condition_seqs,
+            student_seed: int = student_seed,
+        ) -> Run:
+            teacher_seq, learner_seq = seqs[CONDITION_ORDER.index(condition)].spawn(2)
+            learner_seed = student_seed if spec.student == "toy" else _int_seed(learner_seq)
+            second = condition.is_second_run
+            first_id = f"{FIRST_RUN}.s{seed_id:02d}"
+            return Run(
+                run_id=f"{condition.slug}.s{seed_id:02d}",
+                seed_id=seed_id,
+                condition=condition,
+                budget=run_budget,
+                teacher_seed=_int_seed(teacher_seq),
+                learner_seed=learner_seed,
+                prior_from=first_id if second else None,
+                init_from=first_id if condition.fine_tune else None,
+                reported=reported,
+            )
+
+        first_key = ""
+        if spec.needs_first_run:
+            reported = first_condition in spec.conditions
+            first = make_run(first_condition, budget if reported else half, reported)
+            runs[first.run_id] = first
+            first_key = f"{first.run_id}:{FIRST}"
+            stages[first_key] = Stage(first_key, first.run_id, FIRST, half, half, (), True)
+            if reported:
+                key = f"{first.run_id}:{REST}"
+                stages[key] = Stage(key, first.run_id, REST, budget, budget - half, (first_key,))
+        for condition in spec.ordered_conditions():
+            if condition == first_condition:
+                continue
+            if condition.is_second_run:
+                run = make_run(condition, budget - half)
+                key = f"{run.run_id}:{SECOND}"
+                stages[key] = Stage(key, run.run_id, SECOND, run.budget, run.budget, (first_key,))
+            else:
+                run = make_run(condition, budget)
+                key = f"{run.run_id}:{BASELINE}"
+                stages[key] = Stage(key, run.run_id, BASELINE, budget, budget)
+            runs[run.run_id] = run
+    return RunGraph(runs, stages)

@@ -1,0 +1,133 @@
+"""Reading a results folder: per-run scores, the Table 1 summary, stage completion.
+
+Layout of ``OUT/`` (see also :mod:`orchestration.experiment`)::
+
+    experiment.toml          the resolved spec that produced this folder
+    teacher.sqlite           the embedded teacher service's store (when embedded)
+    runs/<run id>/           one folder per student run (run id = student id)
+        run.json             the run: condition, seed id, seeds, budget
+        worker.json          the worker's pid, host and attempt number
+        episodes.jsonl       the write-ahead episode journal {n, task_id, task, reward, steps}
+        metrics.jsonl        one row per evaluation {episodes, used, time, score, ...}
+        checkpoint/          the learner + state.json (resume point)
+        half/, prior.json    first runs only: the K/2 learner and the exported prior
+    results.json             per-run scores, written when the experiment ends
+    results.md               the Table 1 summary
+"""
+
+from __future__ import annotations
+
+import json
+import math
+import warnings
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from orchestration.graph import FIRST, RunGraph, Stage
+from orchestration.spec import ExperimentSpec
+from student_worker.worker import CHECKPOINT, PRIOR, STATE, read_metrics
+
+__all__ = ["format_table", "run_scores", "stage_done", "stage_progress", "summarise"]
+
+
+def _state(run_dir: Path) -> dict[str, Any] | None:
+    for name in (CHECKPOINT, CHECKPOINT + ".old"):
+        path = run_dir / name / STATE
+        if path.exists():
+            try:
+                data: dict[str, Any] = json.loads(path.read_text())
+                return data
+            except (OSError, ValueError):
+                continue
+    return None
+
+
+def stage_progress(run_dir: Path) -> int:
+    """Budget units the run's last checkpoint holds."""
+    state = _state(run_dir)
+    return int(state["used"]) if state else 0
+
+
+def stage_done(run_dir: Path, stage: Stage) -> bool:
+    """True when the run's checkpoint is at or past the stage's stop (and, for a first
+    run, its prior and ``half`` learner exist)."""
+    state = _state(run_dir)
+    if state is None or int(state["used"]) < stage.stop_at:
+        return False
+    if stage.kind == FIRST:
+        return bool(state.get("milestone_done")) and (run_dir / PRIOR).exists()
+    return True
+
+
+def run_scores(run_dir: Path, half: int) -> dict[str, float]:
+    """Score at K/2 (first evaluation at or after it) and at the run's end."""
+    rows = read_metrics(run_dir)
+    if not rows:
+        return {"half": math.nan, "final": math.nan, "used": 0}
+    at_half = next((r["score"] for r in rows if r["used"] >= half), math.nan)
+    return {"half": float(at_half), "final": float(rows[-1]["score"]), "used": rows[-1]["used"]}
+
+
+def summarise(spec: ExperimentSpec, graph: RunGraph, out: Path) -> dict[str, Any]:
+    """Per condition, per seed: scores at K/2 (baselines and ALP-GMM) and at the end."""
+    table: dict[str, Any] = {}
+    for run in graph.runs.values():
+        if not run.reported:
+            continue
+        scores = run_scores(out / "runs" / run.run_id, spec.half)
+        if run.condition.is_second_run:
+            scores["half"] = math.nan  # a second run starts at K/2
+        entry = table.setdefault(run.condition.label, {})
+        entry[str(run.seed_id)] = scores
+    return table
+
+
+def _welch_mark(values: np.ndarray, reference: np.ndarray) -> str:
+    """``*`` significantly better than the reference, ``-`` worse (Welch, p < 0.05)."""
+    from scipy import stats
+
+    if values.size < 2 or reference.size < 2 or np.array_equal(values, reference):
+        return ""
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore", RuntimeWarning)
+        result = stats.ttest_ind(values, reference, equal_var=False)
+    if not np.isfinite(result.pvalue) or result.pvalue >= 0.05:
+        return ""
+    return "*" if values.mean() > reference.mean() else "-"
+
+
+def format_table(spec: ExperimentSpec, summary: dict[str, Any]) -> str:
+    """The paper's Table 1 layout: mean ± std over seeds of % mastered, Welch vs ALP-GMM."""
+
+    def values(label: str, key: str) -> np.ndarray:
+        rows = summary.get(label, {})
+        return np.array([rows[s][key] for s in sorted(rows, key=int)], dtype=np.float64)
+
+    def cell(v: np.ndarray, mark: str = "") -> str:
+        v = v[np.isfinite(v)]
+        if v.size == 0:
+            return "—"
+        return f"{np.mean(v):.1f} ± {np.std(v):.1f}{mark}"
+
+    reference = values("alp-gmm", "final")
+    unit = spec.unit
+    lines = [
+        f"| condition | % mastered at K/2 = {spec.half} {unit} | at K = {spec.budget} {unit} "
+        "| seeds |",
+        "|---|---|---|---|",
+    ]
+    for condition in spec.ordered_conditions():
+        label = condition.label
+        final = values(label, "final")
+        mark = "" if label == "alp-gmm" or reference.size == 0 else _welch_mark(final, reference)
+        lines.append(
+            f"| {label} | {cell(values(label, 'half'))} | {cell(final, mark)} | {final.size} |"
+        )
+    lines.append("")
+    lines.append(
+        "`*` / `-`: better / worse than ALP-GMM at K (Welch's t-test, p < 0.05). Second runs "
+        "start at K/2, so their K/2 column is empty."
+    )
+    return "\n".join(lines)

@@ -1,0 +1,317 @@
+"""Experiment specs: the TOML file a user writes, as frozen typed dataclasses.
+
+An experiment is the AGAIN study (Sec. 4 of the paper) for one kind of student: a set of
+conditions (teachers, each second-run teacher from scratch or fine-tuned), a number of
+seeds, a budget K, and how to run it (evaluation and checkpoint intervals, resources per
+run, where the teacher service lives). :func:`load_experiment` reads and validates a
+file; :func:`spec_to_toml` writes the resolved spec next to the results, so a results
+folder always says exactly what produced it.
+
+    name = "toy-paper"
+    student = "toy"                 # walker-default | walker-short | toy
+    conditions = ["alp-gmm", "random", "oracle", "again-r", "again-r fine-tune"]
+    seeds = 30                      # a count (seeds 0..29) or a list of seed ids
+    budget = 20000                  # K: env steps (episodes for the toy student)
+    eval_every = 1000
+"""
+
+from __future__ import annotations
+
+import re
+import tomllib
+from dataclasses import asdict, dataclass, field, fields
+from pathlib import Path
+from typing import Any
+
+import tomli_w
+
+from student_worker.toy import ToyStudentConfig
+from teacher_service.teachers import TEACHER_NAMES, teacher_hyperparameters
+
+__all__ = [
+    "BASELINES",
+    "CONDITION_ORDER",
+    "FIRST_RUN",
+    "SECOND_RUNS",
+    "STUDENTS",
+    "Condition",
+    "ExperimentSpec",
+    "Resources",
+    "load_experiment",
+    "parse_condition",
+    "spec_from_dict",
+    "spec_to_toml",
+]
+
+STUDENTS = ("walker-default", "walker-short", "toy")
+FIRST_RUN = "alp-gmm"
+SECOND_RUNS = ("in-p", "in-t", "in-r", "again-p", "again-t", "again-r")
+BASELINES = ("random", "oracle")
+FINE_TUNE = "fine-tune"
+_FINE_TUNE_FORMS = re.compile(r"^\s*([a-z-]+?)\s*(?:\(\s*fine-tune\s*\)|[ +:/]\s*fine-tune)\s*$")
+_NAME = re.compile(r"^[A-Za-z0-9._-]{1,64}$")
+
+
+@dataclass(frozen=True, order=True)
+class Condition:
+    """One row of the paper's Table 1: a teacher, and for IN/AGAIN how the student starts."""
+
+    algorithm: str
+    """A teacher name of :data:`teacher_service.teachers.TEACHER_NAMES`."""
+    fine_tune: bool = False
+    """Second runs only: start from the first run's K/2 learner instead of a fresh one."""
+
+    @property
+    def label(self) -> str:
+        """The canonical spelling, e.g. ``"again-r fine-tune"``."""
+        return f"{self.algorithm} {FINE_TUNE}" if self.fine_tune else self.algorithm
+
+    @property
+    def slug(self) -> str:
+        """The spelling used in run and student ids, e.g. ``"again-r-ft"``."""
+        return f"{self.algorithm}-ft" if self.fine_tune else self.algorithm
+
+    @property
+    def is_second_run(self) -> bool:
+        return self.algorithm in SECOND_RUNS
+
+
+CONDITION_ORDER: tuple[Condition, ...] = (
+    *(Condition(name, ft) for name in reversed(SECOND_RUNS) for ft in (False, True)),
+    Condition(FIRST_RUN),
+    *(Condition(name) for name in ("oracle", "random")),
+)
+"""The paper's Table 1 order (AGAIN-R first, the baselines last)."""
+
+
+def parse_condition(text: str) -> Condition:
+    """``"again-r"``, ``"again-r fine-tune"`` or ``"again-r (fine-tune)"`` -> Condition."""
+    if not isinstance(text, str):
+        raise ValueError(f"a condition is a string, got {text!r}")
+    match = _FINE_TUNE_FORMS.match(text)
+    name, fine_tune = (match.group(1), True) if match else (text.strip(), False)
+    if name not in TEACHER_NAMES:
+        raise ValueError(f"unknown condition {text!r}: the teachers are {', '.join(TEACHER_NAMES)}")
+    if fine_tune and name not in SECOND_RUNS:
+        raise ValueError(
+            f"condition {text!r}: only second runs ({', '.join(SECOND_RUNS)}) can fine-tune"
+        )
+    return Condition(name, fine_tune)
+
+
+@dataclass(frozen=True)
+class Resources:
+    """What Ray reserves for one student run."""
+
+    num_cpus: float = 1.0
+    """CPUs per run; the worker sizes its thread pools to this (at least one thread)."""
+    num_gpus: float = 0.0
+    """GPUs per run (a fraction shares a GPU between runs); 0 trains on the CPU."""
+
+    def __post_init__(self) -> None:
+        if not self.num_cpus > 0:
+            raise ValueError(f"resources.num_cpus must be > 0, got {self.num_cpus}")
+        if self.num_gpus < 0:
+            raise ValueError(f"resources.num_gpus must be >= 0, got {self.num_gpus}")
+
+
+@dataclass(frozen=True)
+class ExperimentSpec:
+    """A whole study: every condition x every seed, on one kind of student."""
+
+    name: str
+    """Names the output folder's classroom; 1 to 64 characters from [A-Za-z0-9._-]."""
+    student: str
+    """``"walker-default"``, ``"walker-short"`` (Stump Tracks + SAC) or ``"toy"``."""
+    conditions: tuple[Condition, ...]
+    """The conditions to report; the ALP-GMM first run is added whenever IN/AGAIN runs."""
+    seeds: tuple[int, ...]
+    """Seed ids; seed id s of root seed r is ``SeedSequence(r).spawn(s + 1)[s]``."""
+    budget: int
+    """K: env steps per condition (episodes for the toy). First and second runs get K/2."""
+    eval_every: int
+    """Evaluate on the test set every this many env steps (episodes for the toy)."""
+    checkpoint_every: int
+    """Checkpoint the learner every this many env steps (episodes for the toy)."""
+    root_seed: int = 0
+    """The one seed of the experiment; every other seed is derived from it."""
+    test_set: str = "uniform-50"
+    """Walker test set (``student_worker.test_sets``); the toy scores its whole grid."""
+    resources: Resources = field(default_factory=Resources)
+    teacher: str = ""
+    """``HOST:PORT`` of a running ``classroom serve``; empty: an embedded server."""
+    first_run_rho: float = 0.1
+    """Random-task ratio of the first run's ALP-GMM (the paper's high exploration: 10%)."""
+    teacher_hyperparameters: dict[str, dict[str, Any]] = field(default_factory=dict)
+    """Per-teacher overrides of the paper's defaults, e.g. ``{"in-r": {"window": 50}}``."""
+    toy: ToyStudentConfig = field(default_factory=ToyStudentConfig)
+    """The toy student's grid (used when ``student == "toy"``)."""
+    sac: dict[str, Any] = field(default_factory=dict)
+    """Overrides of :class:`student_worker.sac_config.SACConfig` (walker students)."""
+    max_restarts: int = 3
+    """How often Ray restarts a dead worker before the run counts as failed."""
+
+    def __post_init__(self) -> None:
+        if not _NAME.match(self.name):
+            raise ValueError(
+                f"name must be 1 to 64 characters from A-Z a-z 0-9 . _ -, got {self.name!r}"
+            )
+        if self.student not in STUDENTS:
+            raise ValueError(f"student must be one of {', '.join(STUDENTS)}, got {self.student!r}")
+        if not self.conditions:
+            raise ValueError("an experiment needs at least one condition")
+        if len(set(self.conditions)) != len(self.conditions):
+            raise ValueError("conditions are listed twice")
+        if not self.seeds or len(set(self.seeds)) != len(self.seeds):
+            raise ValueError(f"seeds must be distinct and not empty, got {list(self.seeds)}")
+        if any(s < 0 for s in self.seeds):
+            raise ValueError("seed ids must be >= 0")
+        if self.budget < 2:
+            raise ValueError(f"budget must be >= 2, got {self.budget}")
+        if self.eval_every < 1 or self.checkpoint_every < 1:
+            raise ValueError("eval_every and checkpoint_every must be >= 1")
+        if self.root_seed < 0:
+            raise ValueError(f"root_seed must be >= 0, got {self.root_seed}")
+        if not 0.0 <= self.first_run_rho <= 1.0:
+            raise ValueError(f"first_run_rho must be in [0, 1], got {self.first_run_rho}")
+        if self.max_restarts < 0:
+            raise ValueError(f"max_restarts must be >= 0, got {self.max_restarts}")
+        for name, overrides in self.teacher_hyperparameters.items():
+            if name not in TEACHER_NAMES:
+                raise ValueError(f"[teacher_hyperparameters.{name}]: no such teacher")
+            known = teacher_hyperparameters(name)
+            unknown = sorted(set(overrides) - set(known))
+            if unknown:
+                raise ValueError(
+                    f"[teacher_hyperparameters.{name}]: unknown {unknown}; known: {sorted(known)}"
+                )
+        if self.student != "toy" and self.test_set:
+            from student_worker.test_sets import TEST_SET_NAMES
+
+            if self.test_set not in TEST_SET_NAMES:
+                raise ValueError(f"test_set must be one of {TEST_SET_NAMES}, got {self.test_set!r}")
+
+    @property
+    def unit(self) -> str:
+        """What the budget counts."""
+        return "episodes" if self.student == "toy" else "env steps"
+
+    @property
+    def half(self) -> int:
+        """K/2: the length of the first run and of every second run."""
+        return self.budget // 2
+
+    @property
+    def needs_first_run(self) -> bool:
+        return any(c.algorithm == FIRST_RUN or c.is_second_run for c in self.conditions)
+
+    def ordered_conditions(self) -> list[Condition]:
+        """The conditions in Table 1 order."""
+        return [c for c in CONDITION_ORDER if c in self.conditions]
+
+
+def _table(data: dict[str, Any], key: str) -> dict[str, Any]:
+    value = data.get(key, {})
+    if not isinstance(value, dict):
+        raise ValueError(f"[{key}] must be a table")
+    return dict(value)
+
+
+def _dataclass_from(cls: type, data: dict[str, Any], where: str) -> Any:
+    names = {f.name for f in fields(cls)}
+    unknown = sorted(set(data) - names)
+    if unknown:
+        raise ValueError(f"[{where}]: unknown keys {unknown}; known: {sorted(names)}")
+    return cls(**data)
+
+
+def spec_from_dict(data: dict[str, Any]) -> ExperimentSpec:
+    """Validate plain TOML data into a spec; every error names the offending key."""
+    data = dict(data)
+    known = {f.name for f in fields(ExperimentSpec)} | {"seed"}
+    unknown = sorted(set(data) - known)
+    if unknown:
+        raise ValueError(f"unknown experiment keys {unknown}; known: {sorted(known)}")
+    for key in ("name", "student", "conditions", "seeds", "budget"):
+        if key not in data:
+            raise ValueError(f"an experiment needs {key!r}")
+    seeds_value = data["seeds"]
+    if isinstance(seeds_value, int) and not isinstance(seeds_value, bool):
+        if seeds_value < 1:
+            raise ValueError(f"seeds must be >= 1, got {seeds_value}")
+        seeds = tuple(range(seeds_value))
+    elif isinstance(seeds_value, list) and all(isinstance(s, int) for s in seeds_value):
+        seeds = tuple(int(s) for s in seeds_value)
+    else:
+        raise ValueError(f"seeds must be a count or a list of seed ids, got {seeds_value!r}")
+    if not isinstance(data["conditions"], list):
+        raise ValueError("conditions must be a list of strings")
+    budget = int(data["budget"])
+    toy = _dataclass_from(ToyStudentConfig, _table(data, "toy"), "toy")
+    sac = _table(data, "sac")
+    if sac:
+        from student_worker.sac_config import SACConfig
+
+        SACConfig.from_dict({**SACConfig().to_dict(), **sac})  # validates the overrides
+    root_seed = data.get("root_seed", data.get("seed", 0))
+    return ExperimentSpec(
+        name=str(data["name"]),
+        student=str(data["student"]),
+        conditions=tuple(parse_condition(c) for c in data["conditions"]),
+        seeds=seeds,
+        budget=budget,
+        eval_every=int(data.get("eval_every", max(1, budget // 20))),
+        checkpoint_every=int(data.get("checkpoint_every", max(1, budget // 20))),
+        root_seed=int(root_seed),
+        test_set=str(data.get("test_set", "uniform-50")),
+        resources=_dataclass_from(Resources, _table(data, "resources"), "resources"),
+        teacher=str(data.get("teacher", "")),
+        first_run_rho=float(data.get("first_run_rho", 0.1)),
+        teacher_hyperparameters={
+            k: dict(v) for k, v in _table(data, "teacher_hyperparameters").items()
+        },
+        toy=toy,
+        sac=sac,
+        max_restarts=int(data.get("max_restarts", 3)),
+    )
+
+
+def load_experiment(path: str | Path) -> ExperimentSpec:
+    """Read an experiment TOML file."""
+    path = Path(path)
+    try:
+        data = tomllib.loads(path.read_text())
+    except tomllib.TOMLDecodeError as error:
+        raise ValueError(f"{path}: not valid TOML: {error}") from None
+    except OSError as error:
+        raise ValueError(f"cannot read experiment {path}: {error}") from None
+    try:
+        return spec_from_dict(data)
+    except (TypeError, ValueError) as error:
+        raise ValueError(f"{path}: {error}") from None
+
+
+def spec_to_dict(spec: ExperimentSpec) -> dict[str, Any]:
+    """Plain TOML-able data; :func:`spec_from_dict` reads it back to an equal spec."""
+    return {
+        "name": spec.name,
+        "student": spec.student,
+        "conditions": [c.label for c in spec.conditions],
+        "seeds": list(spec.seeds),
+        "budget": spec.budget,
+        "eval_every": spec.eval_every,
+        "checkpoint_every": spec.checkpoint_every,
+        "root_seed": spec.root_seed,
+        "test_set": spec.test_set,
+        "teacher": spec.teacher,
+        "first_run_rho": spec.first_run_rho,
+        "max_restarts": spec.max_restarts,
+        "resources": asdict(spec.resources),
+        "teacher_hyperparameters": spec.teacher_hyperparameters,
+        "toy": asdict(spec.toy),
+        "sac": spec.sac,
+    }
+
+
+def spec_to_toml(spec: ExperimentSpec) -> str:
+    return tomli_w.dumps(spec_to_dict(spec))

@@ -1,0 +1,240 @@
+"""One interface over the two kinds of student a worker trains: the toy grid and SAC.
+
+A :class:`Learner` runs one training episode on a task and says how much budget it used
+(env steps; one per episode for the toy), evaluates itself, and saves/loads a checkpoint
+(a directory). ``load_initial`` is the "fine-tune" start of a second run: the toy takes
+the first run's competence grid, SAC takes its four networks (fresh buffer, optimiser
+moments and random streams; see :mod:`student_worker.sac_checkpoint`).
+
+No Ray, no gRPC, no metrics files here: :mod:`student_worker.worker` does those.
+"""
+
+from __future__ import annotations
+
+import os
+import shutil
+from dataclasses import dataclass, field, replace
+from pathlib import Path
+from typing import Any, Protocol
+
+import numpy as np
+
+from student_worker.toy import ToyStudent, ToyStudentConfig
+from teacher_service.teachers import decode_state, encode_state
+
+__all__ = [
+    "TOY_BOX",
+    "Learner",
+    "LearnerSpec",
+    "ToyLearner",
+    "WalkerLearner",
+    "commit_dir",
+    "fresh_dir",
+    "make_learner",
+    "readable_dir",
+    "task_space_of",
+]
+
+TOY_BOX = ((0.0, 0.0), (3.0, 6.0))
+"""The toy grid lives on the Stump Tracks box, so both students share one task space."""
+
+
+@dataclass(frozen=True)
+class LearnerSpec:
+    """What a worker builds: the kind of student and its settings."""
+
+    student: str
+    """``"toy"``, ``"walker-default"`` or ``"walker-short"``."""
+    seed: int
+    toy: ToyStudentConfig = field(default_factory=ToyStudentConfig)
+    sac: dict[str, Any] = field(default_factory=dict)
+    """SACConfig overrides (walker)."""
+    test_set: str = "uniform-50"
+    num_threads: int = 1
+
+
+class Learner(Protocol):
+    def run_episode(self, task: np.ndarray) -> tuple[float, int]:
+        """Train on one episode of ``task``; return (episodic return, env steps used)."""
+        ...
+
+    def evaluate(self) -> dict[str, float]:
+        """``{"score": % of the test set mastered, ...}``."""
+        ...
+
+    def save(self, path: Path) -> None:
+        """Write an exact-resume checkpoint into the (existing, empty) directory ``path``."""
+        ...
+
+    def save_initial(self, path: Path) -> None:
+        """Write what :meth:`load_initial` needs (the first run's K/2 learner)."""
+        ...
+
+    def load(self, path: Path) -> None:
+        """Restore :meth:`save` (exact resume)."""
+        ...
+
+    def load_initial(self, path: Path) -> None:
+        """Start a fresh run from another run's checkpoint (fine-tune)."""
+        ...
+
+
+def task_space_of(student: str) -> tuple[tuple[str, ...], tuple[float, ...], tuple[float, ...]]:
+    """Names, low and high of the task box every student of this kind uses."""
+    if student == "toy":
+        return ("x0", "x1"), TOY_BOX[0], TOY_BOX[1]
+    from student_worker.envs import TASK_HIGH, TASK_LOW
+
+    return (
+        ("stump_height", "stump_spacing"),
+        tuple(float(x) for x in TASK_LOW),
+        tuple(float(x) for x in TASK_HIGH),
+    )
+
+
+def reward_range_of(student: str) -> tuple[float, float]:
+    """Toy returns are competences in [0, 1]; the walker's range is the paper's."""
+    return (0.0, 1.0) if student == "toy" else (-150.0, 350.0)
+
+
+def make_learner(spec: LearnerSpec) -> Learner:
+    if spec.student == "toy":
+        return ToyLearner(spec)
+    return WalkerLearner(spec)
+
+
+def fresh_dir(path: Path) -> Path:
+    """A fresh temporary sibling of ``path`` to fill, then :func:`commit_dir`."""
+    tmp = path.with_name(path.name + ".tmp")
+    if tmp.exists():
+        shutil.rmtree(tmp)
+    tmp.mkdir(parents=True)
+    return tmp
+
+
+def commit_dir(tmp: Path, path: Path) -> None:
+    # A rename of a directory over an existing one is not atomic on POSIX: move the old
+    # one aside first; a crash in between leaves ``.old``, which load() falls back to.
+    old = path.with_name(path.name + ".old")
+    if old.exists():
+        shutil.rmtree(old)
+    if path.exists():
+        os.replace(path, old)
+    os.replace(tmp, path)
+    if old.exists():
+        shutil.rmtree(old)
+
+
+def readable_dir(path: Path) -> Path | None:
+    """``path``, or the ``.old`` copy a crash mid-commit left behind, or None."""
+    if path.is_dir():
+        return path
+    old = path.with_name(path.name + ".old")
+    return old if old.is_dir() else None
+
+
+class ToyLearner:
+    """The grid student of :mod:`student_worker.toy`: one episode is one budget unit."""
+
+    def __init__(self, spec: LearnerSpec) -> None:
+        self.student = ToyStudent(TOY_BOX[0], TOY_BOX[1], spec.seed, spec.toy)
+
+    def run_episode(self, task: np.ndarray) -> tuple[float, int]:
+        return self.student.episode(task), 1
+
+    def evaluate(self) -> dict[str, float]:
+        return {"score": self.student.score()}
+
+    def oracle_corners(self) -> tuple[np.ndarray, np.ndarray]:
+        return self.student.oracle_corners()
+
+    def save(self, path: Path) -> None:
+        (path / "toy.npz").write_bytes(encode_state(self.student.state_dict()))
+
+    def save_initial(self, path: Path) -> None:
+        self.save(path)
+
+    def load(self, path: Path) -> None:
+        self.student.load_state_dict(decode_state((path / "toy.npz").read_bytes()))
+
+    def load_initial(self, path: Path) -> None:
+        # The competence grid carries over; the noise stream too, which is harmless and
+        # keeps the fine-tuned run a pure continuation of the first run's student.
+        self.load(path)
+
+
+class WalkerLearner:
+    """SAC on Stump Tracks (the paper's student)."""
+
+    def __init__(self, spec: LearnerSpec) -> None:
+        import gymnasium
+
+        import student_worker.envs  # noqa: F401  (registers StumpTracks-v0)
+        from student_worker.sac import SACAgent
+        from student_worker.sac_config import SACConfig
+
+        walker = spec.student.removeprefix("walker-")
+        self.spec = spec
+        self.env = gymnasium.make("StumpTracks-v0", walker=walker)
+        self.eval_env = gymnasium.make("StumpTracks-v0", walker=walker)
+        self.config = SACConfig.from_dict(
+            {**SACConfig().to_dict(), **spec.sac, "num_threads": spec.num_threads}
+        )
+        space = self.env.action_space
+        self.obs_dim = int(np.prod(self.env.observation_space.shape or (0,)))
+        self.act_dim = int(np.prod(space.shape or (0,)))
+        self.action_low = np.asarray(getattr(space, "low"), dtype=np.float64)  # noqa: B009
+        self.action_high = np.asarray(getattr(space, "high"), dtype=np.float64)  # noqa: B009
+        self.agent = SACAgent(
+            self.obs_dim, self.act_dim, self.action_low, self.action_high, self.config, spec.seed
+        )
+        self.episodes = 0
+        """Training episodes run: each one's track seed is derived from it (resumable)."""
+
+    def _episode_seed(self) -> int:
+        seq = np.random.SeedSequence(self.spec.seed, spawn_key=(1, self.episodes))
+        return int(seq.generate_state(1)[0])
+
+    def run_episode(self, task: np.ndarray) -> tuple[float, int]:
+        options = {"stump_height": float(task[0]), "stump_spacing": float(task[1])}
+        obs, _ = self.env.reset(seed=self._episode_seed(), options=options)
+        total, steps, done = 0.0, 0, False
+        agent = self.agent
+        while not done:
+            action = agent.act(obs)
+            next_obs, reward, terminated, truncated, _ = self.env.step(action)
+            done = bool(terminated or truncated)
+            agent.observe(obs, action, float(reward), next_obs, bool(terminated), bool(truncated))
+            obs = next_obs
+            total += float(reward)
+            steps += 1
+        self.episodes += 1
+        return total, steps
+
+    def evaluate(self) -> dict[str, float]:
+        from student_worker.test_sets import evaluate
+
+        def policy(obs: np.ndarray) -> np.ndarray:
+            return self.agent.act(obs, deterministic=True)
+
+        result = evaluate(policy, self.eval_env, self.spec.test_set, seed=self.spec.seed)
+        return {"score": result.percent_mastered, "mean_return": float(np.mean(result.returns))}
+
+    def save(self, path: Path) -> None:
+        self.agent.save(path / "sac")
+        (path / "learner.npz").write_bytes(encode_state({"episodes": self.episodes}))
+
+    def save_initial(self, path: Path) -> None:
+        # Weights only: a fine-tuned run starts with a fresh buffer anyway.
+        self.agent.save(path / "sac", include_buffer=False)
+
+    def load(self, path: Path) -> None:
+        from student_worker.sac_checkpoint import load_agent
+
+        self.agent = load_agent(path / "sac")
+        self.episodes = int(decode_state((path / "learner.npz").read_bytes())["episodes"])
+
+    def load_initial(self, path: Path) -> None:
+        from student_worker.sac_checkpoint import load_pretrained
+
+        self.agent = load_pretrained(path / "sac", replace(self.config), seed=self.spec.seed)

@@ -1,0 +1,392 @@
+"""The student worker: one Ray actor per student run (the only module here with side effects).
+
+It connects to the teacher service (:class:`teacher_service.client.TeacherClient`), runs
+the ``RunEpisodes`` stream (next task in, episode result out), trains its
+:class:`~student_worker.learners.Learner`, evaluates every ``eval_every`` budget units,
+appends metrics to ``metrics.jsonl`` and checkpoints every ``checkpoint_every`` units.
+
+Exactly-once episodes across crashes (the reconciliation of learner and teacher)
+-------------------------------------------------------------------------------
+The teacher acknowledges every episode at once; the learner is checkpointed only now and
+then. So that a restarted worker neither loses an acknowledged episode nor makes the
+teacher count one twice, the worker keeps a write-ahead journal, ``episodes.jsonl``:
+
+1. run the episode of task ``n`` (the learner trains on it);
+2. append ``{n, task_id, task, reward, steps}`` to the journal (flushed to the OS);
+3. report it on the stream; the acknowledgement carries task ``n + 1``.
+
+A checkpoint (``checkpoint/``: the learner plus ``state.json`` with the episode count,
+the budget used and the pending task) is one directory, replaced as a whole. On resume
+the worker loads it, then *replays* every journal row after it: the learner trains
+again on the same task (the toy student is deterministic, so it reaches exactly the
+state it had; SAC re-collects the episode), and the report is not sent again, because
+row ``n + 1`` exists only if report ``n`` was acknowledged. The last row is re-sent: the
+server applies a task id once and answers a repeat with the task it issued the first
+time, so whether or not the crash beat the acknowledgement, the teacher counts it once
+and the worker continues with the same next task. When the teacher service itself goes
+away, the client re-opens the stream and re-sends the same report until it is back
+(up to ``reconnect_timeout_s``). The teacher's count and the learner's count are then
+equal, and the toy study gives the same final numbers as an uninterrupted one.
+
+The one gap: a crash between the very first task's issue and the first checkpoint leaves
+that task outstanding in the teacher (the restarted worker asks for a new first task).
+The worker checkpoints right after receiving the first task to keep the window small.
+"""
+
+from __future__ import annotations
+
+import json
+import os
+import socket
+import time
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from student_worker.learners import (
+    Learner,
+    LearnerSpec,
+    commit_dir,
+    fresh_dir,
+    make_learner,
+    readable_dir,
+)
+from teacher_service.threads import limit_threads
+
+__all__ = ["StageResult", "StudentWorker", "WorkerConfig", "read_journal", "read_metrics"]
+
+CHECKPOINT, HALF, PRIOR = "checkpoint", "half", "prior.json"
+JOURNAL, METRICS, STATE, WORKER = "episodes.jsonl", "metrics.jsonl", "state.json", "worker.json"
+
+
+@dataclass(frozen=True)
+class WorkerConfig:
+    """Everything one student run needs; the orchestrator builds it from the spec."""
+
+    run_dir: str
+    teacher_address: str
+    classroom_id: str
+    student_id: str
+    learner: LearnerSpec
+    budget: int
+    """The run's whole budget (env steps; episodes for the toy)."""
+    eval_every: int
+    checkpoint_every: int
+    init_from: str | None = None
+    """A ``half`` checkpoint to start from (fine-tune)."""
+    milestone_at: int | None = None
+    """First runs: at this budget keep a ``half`` checkpoint and export the prior."""
+    num_threads: int = 1
+    teacher_token: str | None = None
+    reconnect_timeout_s: float = 300.0
+    """How long to keep retrying a teacher service that went away."""
+    rpc_timeout_s: float = 30.0
+    extra: dict[str, Any] = field(default_factory=dict)
+    """Free-form labels copied into ``worker.json`` (condition, seed id)."""
+
+
+@dataclass(frozen=True)
+class StageResult:
+    student_id: str
+    episodes: int
+    used: int
+    """Budget units spent (env steps; episodes for the toy)."""
+    score: float
+    wall_s: float
+    """Seconds this call spent (replay included)."""
+    replayed: int
+    """Journal rows replayed after a restart."""
+
+
+def _jsonl_rows(path: Path) -> list[dict[str, Any]]:
+    """The complete rows of a JSONL file; a torn last line (a crash mid-write) is cut off."""
+    if not path.exists():
+        return []
+    data = path.read_bytes()
+    end = data.rfind(b"\n") + 1
+    if end < len(data):
+        with path.open("r+b") as f:
+            f.truncate(end)
+        data = data[:end]
+    return [json.loads(line) for line in data.decode().splitlines() if line.strip()]
+
+
+def read_journal(run_dir: str | Path) -> list[dict[str, Any]]:
+    return _jsonl_rows(Path(run_dir) / JOURNAL)
+
+
+def read_metrics(run_dir: str | Path) -> list[dict[str, Any]]:
+    return _jsonl_rows(Path(run_dir) / METRICS)
+
+
+def _write_json(path: Path, data: Any) -> None:
+    tmp = path.with_name(path.name + ".tmp")
+    tmp.write_text(json.dumps(data))
+    os.replace(tmp, path)
+
+
+class StudentWorker:
+    """Trains student runs, one call at a time; ``ray.remote(StudentWorker)`` is the actor.
+
+    An actor is a process with torch, gRPC and the env loaded, which takes seconds to
+    start: about as long as a whole toy run. So the orchestrator keeps one actor per
+    slot and hands it run after run; each :meth:`run` call is self-contained (all its
+    state is in the run folder), which is also what lets Ray restart a dead actor and
+    retry the call.
+    """
+
+    def __init__(self, num_threads: int = 1, uses_torch: bool = True) -> None:
+        limit_threads(max(1, num_threads), include_torch=uses_torch)
+        self.config: WorkerConfig | None = None
+        self.run_dir = Path(".")
+
+    def _record_start(self) -> int:
+        path = self.run_dir / WORKER
+        attempt = 1
+        if path.exists():
+            try:
+                attempt = int(json.loads(path.read_text()).get("attempt", 0)) + 1
+            except (ValueError, OSError):
+                attempt = 1
+        assert self.config is not None
+        _write_json(
+            path,
+            {
+                "pid": os.getpid(),
+                "host": socket.gethostname(),
+                "attempt": attempt,
+                "started": time.time(),
+                **self.config.extra,
+            },
+        )
+        return attempt
+
+    def pid(self) -> int:
+        return os.getpid()
+
+    # -- the loop ----------------------------------------------------------------------
+
+    def run(self, config: WorkerConfig, stop_at: int) -> StageResult:
+        """Train ``config``'s run until ``stop_at`` budget units, resuming from its folder."""
+        from teacher_service.client import TeacherClient
+
+        started = time.perf_counter()
+        self.config = cfg = config
+        self.run_dir = Path(config.run_dir)
+        self.run_dir.mkdir(parents=True, exist_ok=True)
+        self._record_start()
+        stop_at = min(stop_at, cfg.budget)
+        learner, state = self._restore()
+        client = TeacherClient(
+            cfg.teacher_address, token=cfg.teacher_token, timeout=cfg.rpc_timeout_s
+        )
+        try:
+            stream = client.episodes(cfg.classroom_id, cfg.student_id)
+            loop = _Loop(self, cfg, learner, state, client, stream)
+            replayed = loop.replay()
+            loop.train(stop_at)
+            stream.close()
+        finally:
+            client.close()
+        return StageResult(
+            cfg.student_id,
+            int(state["episodes"]),
+            int(state["used"]),
+            float(state.get("score", float("nan"))),
+            time.perf_counter() - started,
+            replayed,
+        )
+
+    def _restore(self) -> tuple[Learner, dict[str, Any]]:
+        cfg = self.config
+        assert cfg is not None
+        learner = make_learner(cfg.learner)
+        checkpoint = readable_dir(self.run_dir / CHECKPOINT)
+        if checkpoint is not None:
+            learner.load(checkpoint)
+            state: dict[str, Any] = json.loads((checkpoint / STATE).read_text())
+            # Metrics after the checkpoint are written again by the replay.
+            rows = read_metrics(self.run_dir)
+            kept = [r for r in rows if r["episodes"] <= state["episodes"]]
+            if len(kept) != len(rows):
+                text = "".join(json.dumps(r) + "\n" for r in kept)
+                tmp = self.run_dir / (METRICS + ".tmp")
+                tmp.write_text(text)
+                os.replace(tmp, self.run_dir / METRICS)
+            return learner, state
+        if cfg.init_from is not None:
+            source = readable_dir(Path(cfg.init_from))
+            if source is None:
+                raise FileNotFoundError(f"fine-tune checkpoint {cfg.init_from} is missing")
+            learner.load_initial(source)
+        for name in (JOURNAL, METRICS):
+            (self.run_dir / name).unlink(missing_ok=True)
+        state = {
+            "episodes": 0,
+            "used": 0,
+            "pending": None,
+            "next_eval": 0,
+            "next_checkpoint": cfg.checkpoint_every,
+            "milestone_done": cfg.milestone_at is None,
+        }
+        return learner, state
+
+    def checkpoint(self, learner: Learner, state: dict[str, Any]) -> None:
+        """Replace ``checkpoint/`` with the learner and ``state`` (one directory swap)."""
+        path = self.run_dir / CHECKPOINT
+        tmp = fresh_dir(path)
+        learner.save(tmp)
+        (tmp / STATE).write_text(json.dumps(state))
+        commit_dir(tmp, path)
+
+
+class _Loop:
+    """One call's worth of training: replay the journal, then train live."""
+
+    def __init__(
+        self,
+        worker: StudentWorker,
+        config: WorkerConfig,
+        learner: Learner,
+        state: dict[str, Any],
+        client: Any,
+        stream: Any,
+    ) -> None:
+        self.worker = worker
+        self.cfg = config
+        self.learner = learner
+        self.state = state
+        self.client = client
+        self.stream = stream
+        self.journal = (worker.run_dir / JOURNAL).open("a")
+        self.metrics = (worker.run_dir / METRICS).open("a")
+        self.started = time.time()
+
+    def _retrying(self, call: Any) -> Any:
+        """``call()``, retried while the teacher service is unavailable."""
+        from teacher_service.errors import ServiceError, UnavailableError
+
+        deadline = time.monotonic() + self.cfg.reconnect_timeout_s
+        delay = 0.2
+        while True:
+            try:
+                return call()
+            except (UnavailableError, ServiceError) as error:
+                code = getattr(error, "code", None)
+                transient = isinstance(error, UnavailableError) or (
+                    code is not None and code.name in ("DEADLINE_EXCEEDED", "UNAVAILABLE")
+                )
+                if not transient or time.monotonic() > deadline:
+                    raise
+                time.sleep(delay)
+                delay = min(5.0, delay * 2)
+
+    def replay(self) -> int:
+        """Re-train on the journal rows after the checkpoint; re-send the last report."""
+        rows = [r for r in read_journal(self.worker.run_dir) if r["n"] > self.state["episodes"]]
+        for i, row in enumerate(rows):
+            if row["n"] != self.state["episodes"] + 1:
+                raise RuntimeError(
+                    f"{self.worker.run_dir}/{JOURNAL}: row {row['n']} follows episode "
+                    f"{self.state['episodes']}; the journal and the checkpoint disagree"
+                )
+            task = np.asarray(row["task"], dtype=np.float64)
+            _, steps = self.learner.run_episode(task)
+            self.state["episodes"] = row["n"]
+            self.state["used"] += steps
+            if i + 1 < len(rows):
+                nxt = rows[i + 1]
+                self.state["pending"] = {"task_id": nxt["task_id"], "task": nxt["task"]}
+            else:
+                self._report(row["task_id"], row["reward"], row["task"])
+            self._after_episode()
+        return len(rows)
+
+    def _report(self, task_id: str, reward: float, task: list[float]) -> None:
+        issued = self._retrying(lambda: self.stream.report(task_id, reward, task))
+        self.state["pending"] = {"task_id": issued.task_id, "task": issued.values.tolist()}
+
+    def train(self, stop_at: int) -> None:
+        state = self.state
+        if state["pending"] is None and state["used"] < stop_at:
+            first = self._retrying(self.stream.first)
+            state["pending"] = {"task_id": first.task_id, "task": first.values.tolist()}
+            self._evaluate()  # the score before any training
+            self.worker.checkpoint(self.learner, state)
+        while state["used"] < stop_at:
+            pending = state["pending"]
+            task = np.asarray(pending["task"], dtype=np.float64)
+            reward, steps = self.learner.run_episode(task)
+            state["episodes"] += 1
+            state["used"] += steps
+            row = {
+                "n": state["episodes"],
+                "task_id": pending["task_id"],
+                "task": pending["task"],
+                "reward": reward,
+                "steps": steps,
+            }
+            self.journal.write(json.dumps(row) + "\n")
+            self.journal.flush()
+            self._report(pending["task_id"], reward, pending["task"])
+            self._after_episode()
+        self._finish(stop_at)
+
+    def _after_episode(self) -> None:
+        state, cfg = self.state, self.cfg
+        at_milestone = not state["milestone_done"] and state["used"] >= (cfg.milestone_at or 0)
+        if state["used"] >= state["next_eval"] or at_milestone:
+            self._evaluate()
+        if at_milestone:
+            self._milestone()
+        if state["used"] >= state["next_checkpoint"] or at_milestone:
+            while state["next_checkpoint"] <= state["used"]:
+                state["next_checkpoint"] += cfg.checkpoint_every
+            self.worker.checkpoint(self.learner, state)
+
+    def _evaluate(self) -> None:
+        state = self.state
+        scores = self.learner.evaluate()
+        state["score"] = scores["score"]
+        state["last_eval_used"] = state["used"]
+        while state["next_eval"] <= state["used"]:
+            state["next_eval"] += self.cfg.eval_every
+        row = {"episodes": state["episodes"], "used": state["used"], "time": time.time(), **scores}
+        self.metrics.write(json.dumps(row) + "\n")
+        self.metrics.flush()
+
+    def _milestone(self) -> None:
+        """K/2 of a first run: keep the learner for fine-tuning and export the prior."""
+        run_dir = self.worker.run_dir
+        half = run_dir / HALF
+        tmp = fresh_dir(half)
+        self.learner.save_initial(tmp)
+        commit_dir(tmp, half)
+        prior = self._retrying(
+            lambda: self.client.export_prior(self.cfg.classroom_id, self.cfg.student_id)
+        )
+        _write_json(run_dir / PRIOR, _plain(prior))
+        self.state["milestone_done"] = True
+
+    def _finish(self, stop_at: int) -> None:
+        state = self.state
+        if state["used"] >= stop_at and state.get("last_eval_used") != state["used"]:
+            self._evaluate()  # every stage ends with a score at its stop point
+        self.worker.checkpoint(self.learner, state)
+        self.journal.close()
+        self.metrics.close()
+
+
+def _plain(value: Any) -> Any:
+    """JSON-able copy of a prior (numpy arrays become lists)."""
+    if isinstance(value, np.ndarray):
+        return value.tolist()
+    if isinstance(value, dict):
+        return {str(k): _plain(v) for k, v in value.items()}
+    if isinstance(value, list | tuple):
+        return [_plain(v) for v in value]
+    if isinstance(value, np.generic):
+        return value.item()
+    return value
