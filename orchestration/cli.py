@@ -10,13 +10,14 @@ import argparse
 import sys
 from collections.abc import Sequence
 
+import orchestration.cli_run as cli_run
 import orchestration.cli_serve as cli_serve
 import orchestration.cli_status as cli_status
 import orchestration.cli_teachers as cli_teachers
 
 __all__ = ["build_parser", "main"]
 
-_COMMAND_MODULES = (cli_teachers, cli_serve, cli_status)
+_COMMAND_MODULES = (cli_teachers, cli_serve, cli_status, cli_run)
 
 
 def build_parser() -> argparse.ArgumentParser:

@@ -1,0 +1,143 @@
+"""``classroom run``: run (or resume) an experiment on Ray against a teacher service.
+
+    classroom run EXPERIMENT.toml [--out DIR] [--ray-address auto] [--teacher HOST:PORT]
+    classroom run --preset toy-paper
+    classroom run --list-presets
+
+With no ``--ray-address`` it starts a local Ray (``--num-cpus``, default all CPUs) and,
+with no ``--teacher``, an embedded teacher server whose SQLite store lives in the output
+folder; both stop at the end. Run the same command again and it skips finished runs and
+resumes interrupted ones. On a cluster::
+
+    ray job submit --address http://HEAD:8265 --working-dir . -- \\
+        classroom run --preset paper-default --ray-address auto \\
+        --teacher TEACHER_HOST:50051 --out /shared/results/paper-default
+"""
+
+from __future__ import annotations
+
+import argparse
+import sys
+from importlib import resources
+from pathlib import Path
+from typing import Any
+
+__all__ = ["PAPER_STEPS_PER_CPU_S", "load_preset", "preset_names", "register"]
+
+PAPER_STEPS_PER_CPU_S = 20_000_000 / (30 * 3600)
+"""The paper's cost: one 20M-step run took about 30 hours on one CPU core."""
+
+
+def preset_names() -> list[str]:
+    folder = resources.files("orchestration.presets")
+    return sorted(
+        p.name.removesuffix(".toml") for p in folder.iterdir() if p.name.endswith(".toml")
+    )
+
+
+def preset_path(name: str) -> Path:
+    if name not in preset_names():
+        raise ValueError(f"no preset {name!r}; presets: {', '.join(preset_names())}")
+    return Path(str(resources.files("orchestration.presets").joinpath(f"{name}.toml")))
+
+
+def load_preset(name: str) -> Any:
+    from orchestration.spec import load_experiment
+
+    return load_experiment(preset_path(name))
+
+
+def register(subparsers: Any) -> None:
+    parser = subparsers.add_parser(
+        "run",
+        help="run or resume an experiment (the AGAIN two-stage protocol) on Ray",
+        description=__doc__.split("\n\n")[1] if __doc__ else None,
+    )
+    parser.add_argument("experiment", nargs="?", help="experiment TOML file")
+    parser.add_argument("--preset", help="a shipped experiment (see --list-presets)")
+    parser.add_argument("--list-presets", action="store_true", help="list presets and exit")
+    parser.add_argument("--out", type=Path, help="results folder (default: results/<name>)")
+    parser.add_argument(
+        "--ray-address", help="Ray cluster to join ('auto' inside `ray job submit`)"
+    )
+    parser.add_argument("--teacher", help="HOST:PORT of a running `classroom serve`")
+    parser.add_argument("--token-file", help="bearer token file of the teacher service")
+    parser.add_argument(
+        "--num-cpus", type=int, help="CPUs of the local Ray (default: all of this machine)"
+    )
+    parser.add_argument("--seeds", type=int, help="override: run only the first N seeds")
+    parser.add_argument(
+        "--dry-run", action="store_true", help="print the run graph and the estimate, run nothing"
+    )
+    parser.set_defaults(handler=run)
+
+
+def run(args: argparse.Namespace) -> int:
+    import dataclasses
+
+    from orchestration.graph import build_run_graph
+    from orchestration.spec import load_experiment
+
+    if args.list_presets:
+        for name in preset_names():
+            spec = load_preset(name)
+            print(
+                f"{name:15s} {spec.student:15s} {len(spec.conditions):2d} conditions x "
+                f"{len(spec.seeds):2d} seeds, K = {spec.budget} {spec.unit}"
+            )
+        return 0
+    if (args.experiment is None) == (args.preset is None):
+        raise ValueError("give an experiment file or --preset NAME (one of them)")
+    spec = load_preset(args.preset) if args.preset else load_experiment(args.experiment)
+    if args.seeds is not None:
+        if args.seeds < 1:
+            raise ValueError("--seeds must be >= 1")
+        spec = dataclasses.replace(spec, seeds=spec.seeds[: args.seeds])
+    graph = build_run_graph(spec)
+    units = sum(s.cost for s in graph.stages.values())
+    print(
+        f"experiment {spec.name!r}: {spec.student}, {len(spec.conditions)} conditions x "
+        f"{len(spec.seeds)} seeds = {len(graph.runs)} runs in {len(graph.stages)} stages, "
+        f"{units:,} {spec.unit} in all",
+        file=sys.stderr,
+    )
+    if spec.student != "toy":
+        cpu_hours = units / PAPER_STEPS_PER_CPU_S / 3600 * spec.resources.num_cpus
+        print(
+            f"estimated cost: {cpu_hours:,.0f} CPU-hours at the paper's "
+            f"{PAPER_STEPS_PER_CPU_S:.0f} env steps/s per CPU (20M steps in 30 h)",
+            file=sys.stderr,
+        )
+    if args.dry_run:
+        for stage in graph.stages.values():
+            after = f" after {', '.join(stage.depends_on)}" if stage.depends_on else ""
+            print(f"{stage.key}: to {stage.stop_at} {spec.unit}{after}")
+        return 0
+
+    from orchestration.experiment import RunOptions, run_experiment
+
+    token = None
+    if args.token_file:
+        from teacher_service.auth import read_token_file
+
+        token = read_token_file(args.token_file)
+    out = args.out or Path("results") / spec.name
+    outcome = run_experiment(
+        spec,
+        RunOptions(
+            out=out,
+            ray_address=args.ray_address,
+            teacher=args.teacher,
+            teacher_token=token,
+            num_cpus=args.num_cpus,
+        ),
+    )
+    print(outcome.table)
+    print(f"\nresults in {out}/ (results.md, results.json, runs/)", file=sys.stderr)
+    if outcome.failed:
+        print(f"{len(outcome.failed)} stages failed or were skipped:", file=sys.stderr)
+        for key, why in sorted(outcome.failed.items()):
+            print(f"  {key}: {why.splitlines()[0][:200]}", file=sys.stderr)
+        print("run the same command again to retry them", file=sys.stderr)
+        return 1
+    return 0

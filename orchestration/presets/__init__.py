@@ -1,0 +1,1 @@
+"""Ready-made experiments for ``classroom run --preset NAME``; each is a TOML file to copy."""

@@ -1,0 +1,64 @@
+"""The two-stage run graph: which runs exist, what they wait for, how they are seeded."""
+
+from __future__ import annotations
+
+import dataclasses
+
+from orchestration.cli_run import load_preset
+from orchestration.graph import build_run_graph, seed_sequence
+from orchestration.spec import Condition, spec_from_dict
+
+BASE = {"name": "g", "student": "toy", "seeds": 2, "budget": 1000}
+
+
+def test_per_seed_shape_of_the_full_table():
+    spec = load_preset("toy-paper")
+    graph = build_run_graph(dataclasses.replace(spec, seeds=(0, 1)))
+    assert len(graph.runs) == 2 * 15
+    stages = graph.stages
+    # ALP-GMM: a first stage to K/2 with the milestone, then the rest to K.
+    first, rest = stages["alp-gmm.s00:first"], stages["alp-gmm.s00:rest"]
+    assert (first.stop_at, first.milestone, first.depends_on) == (spec.half, True, ())
+    assert (rest.stop_at, rest.depends_on) == (spec.budget, ("alp-gmm.s00:first",))
+    # Every IN/AGAIN run waits for its own seed's first run and lasts K/2.
+    second = stages["again-r-ft.s01:second"]
+    assert second.depends_on == ("alp-gmm.s01:first",) and second.cost == spec.half
+    run = graph.runs["again-r-ft.s01"]
+    assert run.prior_from == run.init_from == "alp-gmm.s01"
+    assert graph.runs["again-r.s01"].init_from is None
+    assert stages["random.s00:baseline"].depends_on == ()
+    assert graph.critical_path() == spec.budget
+
+
+def test_first_run_exists_without_being_reported():
+    spec = spec_from_dict({**BASE, "conditions": ["in-p"]})
+    graph = build_run_graph(spec)
+    assert set(graph.stages) == {
+        "alp-gmm.s00:first",
+        "in-p.s00:second",
+        "alp-gmm.s01:first",
+        "in-p.s01:second",
+    }
+    assert not graph.runs["alp-gmm.s00"].reported
+    assert graph.runs["alp-gmm.s00"].budget == 500
+
+
+def test_seeds_are_derived_and_stable_under_other_conditions():
+    small = build_run_graph(spec_from_dict({**BASE, "conditions": ["random"]}))
+    large = build_run_graph(spec_from_dict({**BASE, "conditions": ["random", "again-t", "oracle"]}))
+    assert small.runs["random.s01"] == large.runs["random.s01"]
+    # A listed seed id gives the same run as the same id of a count.
+    listed = build_run_graph(spec_from_dict({**BASE, "seeds": [1], "conditions": ["random"]}))
+    assert listed.runs["random.s01"] == small.runs["random.s01"]
+    # Toy: every condition of a seed faces the same grid; teachers differ.
+    assert large.runs["random.s01"].learner_seed == large.runs["oracle.s01"].learner_seed
+    assert large.runs["random.s01"].teacher_seed != large.runs["oracle.s01"].teacher_seed
+    assert small.runs["random.s00"].learner_seed != small.runs["random.s01"].learner_seed
+    assert seed_sequence(0, 3).spawn_key == (3,)
+
+
+def test_walker_runs_get_their_own_learner_seeds():
+    spec = spec_from_dict({**BASE, "student": "walker-short", "conditions": ["random", "oracle"]})
+    graph = build_run_graph(spec)
+    assert graph.runs["random.s00"].learner_seed != graph.runs["oracle.s00"].learner_seed
+    assert graph.runs["random.s00"].condition == Condition("random")

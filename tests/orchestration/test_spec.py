@@ -1,0 +1,96 @@
+"""Experiment TOML files: parsing, validation, presets, and the round trip to results."""
+
+from __future__ import annotations
+
+import tomllib
+
+import pytest
+
+from orchestration.cli_run import load_preset, preset_names
+from orchestration.spec import (
+    CONDITION_ORDER,
+    Condition,
+    load_experiment,
+    parse_condition,
+    spec_from_dict,
+    spec_to_toml,
+)
+
+MINIMAL = {"name": "x", "student": "toy", "conditions": ["random"], "seeds": 2, "budget": 100}
+
+
+def test_condition_spellings():
+    assert parse_condition("again-r") == Condition("again-r")
+    for text in ("again-r fine-tune", "again-r (fine-tune)", "again-r+fine-tune"):
+        assert parse_condition(text) == Condition("again-r", True)
+    assert Condition("in-p", True).label == "in-p fine-tune"
+    assert Condition("in-p", True).slug == "in-p-ft"
+    with pytest.raises(ValueError, match="only second runs"):
+        parse_condition("random fine-tune")
+    with pytest.raises(ValueError, match="unknown condition"):
+        parse_condition("again-x")
+
+
+def test_table_one_has_fifteen_conditions():
+    assert len(CONDITION_ORDER) == 15
+    assert CONDITION_ORDER[0] == Condition("again-r")
+
+
+def test_seeds_as_count_or_list_and_defaults():
+    spec = spec_from_dict(MINIMAL)
+    assert spec.seeds == (0, 1)
+    assert spec.eval_every == 5 and spec.checkpoint_every == 5
+    assert spec_from_dict({**MINIMAL, "seeds": [3, 7]}).seeds == (3, 7)
+    assert spec.teacher == "" and spec.resources.num_cpus == 1.0
+
+
+@pytest.mark.parametrize(
+    ("change", "message"),
+    [
+        ({"student": "cheetah"}, "student must be"),
+        ({"seeds": 0}, "seeds must be >= 1"),
+        ({"seeds": [1, 1]}, "distinct"),
+        ({"budget": 1}, "budget"),
+        ({"colour": "red"}, "unknown experiment keys"),
+        ({"resources": {"num_cpus": 0}}, "num_cpus"),
+        ({"resources": {"gpus": 1}}, "unknown keys"),
+        ({"toy": {"cells_per_dim": 1}}, "cells_per_dim"),
+        ({"teacher_hyperparameters": {"alp-gmm": {"rhoo": 0.1}}}, "unknown"),
+        ({"conditions": ["random", "random"]}, "twice"),
+        ({"name": "a b"}, "name must be"),
+    ],
+)
+def test_invalid_experiments_name_the_problem(change, message):
+    with pytest.raises(ValueError, match=message):
+        spec_from_dict({**MINIMAL, **change})
+
+
+def test_the_resolved_spec_round_trips_through_toml(tmp_path):
+    spec = load_preset("toy-paper")
+    again = spec_from_dict(tomllib.loads(spec_to_toml(spec)))
+    assert again == spec
+    path = tmp_path / "e.toml"
+    path.write_text(spec_to_toml(spec))
+    assert load_experiment(path) == spec
+
+
+def test_presets_load_and_describe_the_paper():
+    assert set(preset_names()) >= {"quickstart", "toy-paper", "paper-default", "paper-short"}
+    toy = load_preset("toy-paper")
+    assert len(toy.conditions) == 15 and len(toy.seeds) == 30 and toy.student == "toy"
+    for name, walker in (("paper-default", "walker-default"), ("paper-short", "walker-short")):
+        spec = load_preset(name)
+        assert (spec.student, spec.budget, len(spec.seeds), len(spec.conditions)) == (
+            walker,
+            20_000_000,
+            30,
+            15,
+        )
+    assert load_preset("quickstart").student == "walker-default"
+
+
+def test_a_broken_file_is_reported_with_its_path(tmp_path):
+    path = tmp_path / "bad.toml"
+    path.write_text("name = [")
+    with pytest.raises(ValueError, match=r"bad\.toml"):
+        load_experiment(path)

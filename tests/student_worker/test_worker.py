@@ -1,0 +1,134 @@
+"""The student worker without Ray: a real teacher server on a loopback port, real files.
+
+The worker's promise: whatever crashes, every acknowledged episode is counted once by the
+teacher and trained on once by the learner, and the toy student ends exactly where an
+uninterrupted run ends.
+"""
+
+from __future__ import annotations
+
+import json
+import shutil
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from student_worker.learners import LearnerSpec, ToyLearner
+from student_worker.toy import ToyStudentConfig
+from student_worker.worker import (
+    CHECKPOINT,
+    HALF,
+    JOURNAL,
+    PRIOR,
+    StudentWorker,
+    WorkerConfig,
+    read_journal,
+    read_metrics,
+)
+from teacher_service.testing import running_service
+
+TOY = ToyStudentConfig(max_competence=10, mastery_threshold=7, grid_transform="flip")
+LOW, HIGH = (0.0, 0.0), (3.0, 6.0)
+
+
+@pytest.fixture()
+def service():
+    with running_service() as (server, client):
+        client.create_classroom("toy", LOW, HIGH, reward_range=(0.0, 1.0))
+        yield server, client
+
+
+def _config(tmp: Path, port: int, student: str, budget: int, **kw) -> WorkerConfig:
+    return WorkerConfig(
+        run_dir=str(tmp / student),
+        teacher_address=f"127.0.0.1:{port}",
+        classroom_id="toy",
+        student_id=student,
+        learner=LearnerSpec("toy", seed=7, toy=TOY),
+        budget=budget,
+        eval_every=kw.pop("eval_every", 100),
+        checkpoint_every=kw.pop("checkpoint_every", 50),
+        **kw,
+    )
+
+
+def _competence(run_dir: Path) -> np.ndarray:
+    learner = ToyLearner(LearnerSpec("toy", seed=7, toy=TOY))
+    learner.load(run_dir / CHECKPOINT)
+    return learner.student.competence
+
+
+@pytest.fixture()
+def port(service):
+    _, client = service
+    return int(client.address.rsplit(":", 1)[1])
+
+
+def test_a_run_reports_every_episode_once_and_scores_on_schedule(service, port, tmp_path):
+    _, client = service
+    client.add_student("toy", "a", "alp-gmm", seed=3)
+    worker = StudentWorker(num_threads=1, uses_torch=False)
+    result = worker.run(_config(tmp_path, port, "a", budget=600), 600)
+    assert (result.episodes, result.used, result.replayed) == (600, 600, 0)
+    info = client.get_student("toy", "a")
+    assert info.episodes == 600
+    assert info.tasks_issued == 601  # the next task is pending, for a later stage
+    journal = read_journal(tmp_path / "a")
+    assert [row["n"] for row in journal] == list(range(1, 601))
+    assert len({row["task_id"] for row in journal}) == 600
+    assert [row["used"] for row in read_metrics(tmp_path / "a")] == list(range(0, 601, 100))
+
+
+def test_resume_replays_the_journal_and_matches_an_uninterrupted_run(service, port, tmp_path):
+    _, client = service
+    client.add_student("toy", "straight", "alp-gmm", seed=3)
+    client.add_student("toy", "crashed", "alp-gmm", seed=3)
+    StudentWorker(1, False).run(_config(tmp_path, port, "straight", 500), 500)
+
+    crashed = tmp_path / "crashed"
+    StudentWorker(1, False).run(_config(tmp_path, port, "crashed", 500), 200)
+    kept = tmp_path / "kept"
+    shutil.copytree(crashed / CHECKPOINT, kept)  # the checkpoint at 200 episodes
+    StudentWorker(1, False).run(_config(tmp_path, port, "crashed", 500), 337)
+    # A crash after episode 337 was journalled and acknowledged, before any checkpoint:
+    shutil.rmtree(crashed / CHECKPOINT)
+    shutil.copytree(kept, crashed / CHECKPOINT)
+    with (crashed / JOURNAL).open("a") as journal:
+        journal.write('{"n": 338, "task_id": "t')  # torn by the crash mid-write
+
+    result = StudentWorker(1, False).run(_config(tmp_path, port, "crashed", 500), 500)
+    assert result.replayed == 137
+    assert result.episodes == 500
+    assert client.get_student("toy", "crashed").episodes == 500
+    assert client.get_student("toy", "crashed").tasks_issued == 501
+    np.testing.assert_array_equal(_competence(crashed), _competence(tmp_path / "straight"))
+    assert [r["task"] for r in read_journal(crashed)] == [
+        r["task"] for r in read_journal(tmp_path / "straight")
+    ]
+    scores = [(r["used"], r["score"]) for r in read_metrics(crashed)]
+    assert scores == [(r["used"], r["score"]) for r in read_metrics(tmp_path / "straight")]
+
+
+def test_first_run_milestone_keeps_the_half_learner_and_the_prior(service, port, tmp_path):
+    _, client = service
+    client.add_student("toy", "first", "alp-gmm", seed=3, hyperparameters={"fit_rate": 100})
+    config = _config(tmp_path, port, "first", 600, milestone_at=300)
+    StudentWorker(1, False).run(config, 300)
+    prior = json.loads((tmp_path / "first" / PRIOR).read_text())
+    assert prior["episodes"] == 300 and len(prior["gmms"]) == 3  # fits at 100, 200, 300
+    half = _competence(tmp_path / "first")
+    # Continue to the end; the half checkpoint stays what it was at 300 episodes.
+    StudentWorker(1, False).run(config, 600)
+    learner = ToyLearner(LearnerSpec("toy", seed=7, toy=TOY))
+    learner.load(tmp_path / "first" / HALF)
+    np.testing.assert_array_equal(learner.student.competence, half)
+    assert client.get_student("toy", "first").episodes == 600
+
+    # A fine-tuned second run starts from that grid, with the prior uploaded.
+    client.add_student("toy", "second", "again-r", seed=4, prior=prior)
+    second = _config(tmp_path, port, "second", 300, init_from=str(tmp_path / "first" / HALF))
+    StudentWorker(1, False).run(second, 300)
+    assert read_metrics(tmp_path / "second")[0]["score"] == pytest.approx(
+        100.0 * float((half > TOY.mastery_threshold).mean())
+    )
