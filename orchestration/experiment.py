@@ -58,6 +58,9 @@ class RunOptions:
     reconnect_timeout_s: float = 300.0
     max_slots: int | None = None
     """Cap on concurrent runs (default: as many as the cluster's resources allow)."""
+    teacher_host: str | None = None
+    """Interface of an embedded teacher server: default loopback for a local Ray, all
+    interfaces (advertised as this node's IP) when joining a cluster."""
 
 
 @dataclass
@@ -70,6 +73,7 @@ class ExperimentOutcome:
     slots: int = 0
     summary: dict[str, Any] = field(default_factory=dict)
     table: str = ""
+    out: Path | None = None
 
     @property
     def ok(self) -> bool:
@@ -101,7 +105,7 @@ def estimate_cpu_hours(spec: ExperimentSpec, graph: RunGraph, steps_per_s: float
 class _Teacher:
     """The teacher service the runs use: an address, and a server if we started it."""
 
-    def __init__(self, spec: ExperimentSpec, options: RunOptions, bind_all: bool) -> None:
+    def __init__(self, spec: ExperimentSpec, options: RunOptions) -> None:
         from teacher_service.client import TeacherClient
 
         self.server: Any = None
@@ -109,13 +113,13 @@ class _Teacher:
         if address is None:
             from teacher_service.server import create_server
 
-            host = "0.0.0.0" if bind_all else "127.0.0.1"
+            host = options.teacher_host or ("0.0.0.0" if options.ray_address else "127.0.0.1")
             self.server, port = create_server(
                 f"{host}:0", db=str(options.out / "teacher.sqlite"), token=options.teacher_token
             )
             self.server.start()
-            advertised = "127.0.0.1"
-            if bind_all:
+            advertised = host
+            if host in ("0.0.0.0", "[::]"):
                 import ray
 
                 advertised = ray.util.get_node_ip_address()
@@ -277,8 +281,7 @@ def run_experiment(spec: ExperimentSpec, options: RunOptions) -> ExperimentOutco
         else:
             ray.init(address=options.ray_address)
         started_ray = True
-    multi_node = options.ray_address is not None or len(ray.nodes()) > 1
-    teacher = _Teacher(spec, options, bind_all=multi_node and not (options.teacher or spec.teacher))
+    teacher = _Teacher(spec, options)
     try:
         _ensure_classroom(teacher, spec)
         return _drive(spec, graph, options, teacher, progress)
@@ -409,4 +412,5 @@ def _drive(
         slots=slots,
         summary=summary,
         table=table,
+        out=out,
     )

@@ -156,6 +156,7 @@ class StudentWorker:
             {
                 "pid": os.getpid(),
                 "host": socket.gethostname(),
+                "node_id": _ray_node_id(),
                 "attempt": attempt,
                 "started": time.time(),
                 **self.config.extra,
@@ -377,6 +378,18 @@ class _Loop:
         self.worker.checkpoint(self.learner, state)
         self.journal.close()
         self.metrics.close()
+
+
+def _ray_node_id() -> str | None:
+    """The Ray node this worker runs on (None outside Ray)."""
+    try:
+        import ray
+
+        if ray.is_initialized():
+            return str(ray.get_runtime_context().get_node_id())
+    except Exception:  # Ray is optional for the worker loop itself
+        return None
+    return None
 
 
 def _plain(value: Any) -> Any:

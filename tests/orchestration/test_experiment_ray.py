@@ -1,0 +1,197 @@
+"""Whole experiments on a real local Ray cluster of 2 CPUs with the toy student.
+
+Real parts throughout: Ray actors, a gRPC teacher server on a loopback port (embedded,
+or a separate ``classroom serve`` process that the test kills with SIGKILL), SQLite
+files and run folders. The fast tier runs reduced graphs; the full ``toy-paper`` is slow.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import json
+import os
+import signal
+import socket
+import subprocess
+import sys
+import threading
+import time
+from pathlib import Path
+from typing import Any
+
+import pytest
+
+ray = pytest.importorskip("ray")
+
+from orchestration.cli_run import load_preset  # noqa: E402
+from orchestration.experiment import ExperimentOutcome, RunOptions, run_experiment  # noqa: E402
+from orchestration.graph import build_run_graph  # noqa: E402
+from orchestration.progress import Progress  # noqa: E402
+from orchestration.spec import spec_from_dict  # noqa: E402
+from student_worker.worker import read_journal  # noqa: E402
+
+TOY = {"max_competence": 10, "mastery_threshold": 7, "grid_transform": "flip"}
+# The kill tests: one first run, a second run behind it, a baseline; long enough to
+# interrupt (a few seconds per run).
+KILL_SPEC = spec_from_dict(
+    {
+        "name": "toy-kill",
+        "student": "toy",
+        "conditions": ["alp-gmm", "again-r fine-tune", "random"],
+        "seeds": 1,
+        "budget": 3000,
+        "eval_every": 500,
+        "checkpoint_every": 250,
+        "resources": {"num_cpus": 0.5},
+        "toy": TOY,
+    }
+)
+
+
+@pytest.fixture(scope="module", autouse=True)
+def local_ray():
+    ray.init(num_cpus=2, include_dashboard=False, log_to_driver=False)
+    yield
+    ray.shutdown()
+
+
+def _quiet() -> Progress:
+    import io
+
+    return Progress(io.StringIO(), interactive=False)
+
+
+def _run(spec: Any, out: Path, **kw: Any) -> ExperimentOutcome:
+    return run_experiment(spec, RunOptions(out=out, progress=_quiet(), poll_s=0.2, **kw))
+
+
+@pytest.fixture(scope="module")
+def reference(tmp_path_factory):
+    """The kill spec, uninterrupted."""
+    out = tmp_path_factory.mktemp("reference")
+    outcome = _run(KILL_SPEC, out)
+    assert outcome.ok, outcome.failed
+    return outcome
+
+
+def test_reduced_toy_paper_completes_then_a_rerun_skips_it(tmp_path):
+    spec = dataclasses.replace(
+        load_preset("toy-paper"), seeds=(0, 1), budget=400, eval_every=100, checkpoint_every=100
+    )
+    outcome = _run(spec, tmp_path)
+    graph = build_run_graph(spec)
+    assert outcome.ok, outcome.failed
+    assert sorted(outcome.done) == sorted(graph.stages)
+    assert set(outcome.summary) == {c.label for c in spec.conditions}
+    for label, seeds in outcome.summary.items():
+        assert set(seeds) == {"0", "1"}, label
+        for scores in seeds.values():
+            assert scores["used"] == (200 if label.startswith(("in-", "again-")) else 400)
+    table = (tmp_path / "results.md").read_text()
+    assert table.count("\n| ") == 15 + 1
+    assert (tmp_path / "experiment.toml").exists() and (tmp_path / "teacher.sqlite").exists()
+
+    again = _run(spec, tmp_path)
+    assert again.ok and again.durations == {}  # nothing ran twice
+    assert again.summary == outcome.summary
+
+
+def test_a_different_experiment_is_refused_in_the_same_folder(tmp_path):
+    spec = dataclasses.replace(KILL_SPEC, budget=40, seeds=(0,), eval_every=10)
+    assert _run(spec, tmp_path).ok
+    with pytest.raises(ValueError, match="different experiment"):
+        _run(dataclasses.replace(spec, budget=60), tmp_path)
+
+
+def _wait_for_rows(run_dir: Path, rows: int, timeout: float = 120.0) -> None:
+    deadline = time.monotonic() + timeout
+    while time.monotonic() < deadline:
+        journal = run_dir / "episodes.jsonl"
+        if journal.exists() and journal.stat().st_size > 0 and len(read_journal(run_dir)) >= rows:
+            return
+        time.sleep(0.02)
+    raise TimeoutError(f"{run_dir} never reached {rows} episodes")
+
+
+def _in_thread(target: Any) -> tuple[threading.Thread, dict[str, Any]]:
+    box: dict[str, Any] = {}
+
+    def body() -> None:
+        try:
+            box["outcome"] = target()
+        except BaseException as error:  # surfaced by the test
+            box["error"] = error
+
+    thread = threading.Thread(target=body, daemon=True)
+    thread.start()
+    return thread, box
+
+
+def test_a_worker_killed_mid_run_resumes_with_the_same_result(tmp_path, reference):
+    thread, box = _in_thread(lambda: _run(KILL_SPEC, tmp_path))
+    run_dir = tmp_path / "runs" / "random.s00"
+    _wait_for_rows(run_dir, 700)
+    pid = json.loads((run_dir / "worker.json").read_text())["pid"]
+    os.kill(pid, signal.SIGKILL)
+    thread.join(timeout=300)
+    assert "error" not in box, box.get("error")
+    outcome: ExperimentOutcome = box["outcome"]
+    assert outcome.ok, outcome.failed
+    assert json.loads((run_dir / "worker.json").read_text())["attempt"] >= 2
+    journal = read_journal(run_dir)
+    assert [r["n"] for r in journal] == list(range(1, 3001))
+    assert len({r["task_id"] for r in journal}) == 3000  # no episode issued twice
+    assert outcome.summary == reference.summary
+
+
+def _free_port() -> int:
+    with socket.socket() as s:
+        s.bind(("127.0.0.1", 0))
+        return int(s.getsockname()[1])
+
+
+def _serve(db: Path, port: int) -> subprocess.Popen[bytes]:
+    command = [sys.executable, "-m", "orchestration.cli", "serve", "--db", str(db)]
+    command += ["--address", f"127.0.0.1:{port}"]
+    return subprocess.Popen(command, stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
+
+
+def test_teacher_server_sigkilled_and_restarted_leaves_results_unchanged(tmp_path, reference):
+    port = _free_port()
+    db = tmp_path / "served.sqlite"
+    server = _serve(db, port)
+    try:
+        out = tmp_path / "out"
+        thread, box = _in_thread(lambda: _run(KILL_SPEC, out, teacher=f"127.0.0.1:{port}"))
+        _wait_for_rows(out / "runs" / "alp-gmm.s00", 900)
+        server.send_signal(signal.SIGKILL)
+        server.wait(timeout=30)
+        time.sleep(1.0)  # the workers see UNAVAILABLE and keep retrying
+        server = _serve(db, port)
+        thread.join(timeout=300)
+        assert "error" not in box, box.get("error")
+        outcome: ExperimentOutcome = box["outcome"]
+        assert outcome.ok, outcome.failed
+        assert not (out / "teacher.sqlite").exists()  # the external service was used
+        assert outcome.summary == reference.summary
+        for run_id in ("alp-gmm.s00", "random.s00", "again-r-ft.s00"):
+            journal = read_journal(out / "runs" / run_id)
+            assert len({r["task_id"] for r in journal}) == len(journal)
+            ref = read_journal(Path(reference_out(reference)) / "runs" / run_id)
+            assert [r["task"] for r in journal] == [r["task"] for r in ref]
+    finally:
+        server.kill()
+        server.wait(timeout=30)
+
+
+def reference_out(outcome: ExperimentOutcome) -> str:
+    return str(outcome.out)
+
+
+@pytest.mark.slow
+def test_full_toy_paper_graph_completes(tmp_path):
+    spec = load_preset("toy-paper")
+    outcome = _run(spec, tmp_path)
+    assert outcome.ok, outcome.failed
+    assert len(outcome.done) == len(build_run_graph(spec).stages)
+    assert all(len(seeds) == 30 for seeds in outcome.summary.values())
