@@ -25,6 +25,7 @@ from __future__ import annotations
 import itertools
 import math
 from collections.abc import Sequence
+from typing import Any
 
 import torch
 from torch import Tensor, nn
@@ -45,6 +46,31 @@ def _cast(t: Tensor, dtype: torch.dtype) -> Tensor:
     return t if t.dtype == dtype else t.to(dtype)
 
 
+class _Layers(nn.Module):
+    """``weights[i]``, ``biases[i]`` per layer, plus a plain list of them for the hot path.
+
+    Indexing a ParameterList costs microseconds per access, a lot when acting on one
+    observation. Optimisers and ``load_state_dict`` update parameters in place; the list
+    is rebuilt after ``Module.to``/``_apply``, which may replace them.
+    """
+
+    def __init__(self) -> None:
+        super().__init__()
+        self.weights = nn.ParameterList()
+        self.biases = nn.ParameterList()
+        self._layers: list[tuple[Tensor, Tensor]] = []
+
+    def _add_layer(self, w: Tensor, b: Tensor) -> None:
+        self.weights.append(nn.Parameter(w))
+        self.biases.append(nn.Parameter(b))
+        self._layers = list(zip(self.weights, self.biases, strict=True))
+
+    def _apply(self, fn: Any, recurse: bool = True) -> _Layers:
+        super()._apply(fn, recurse)
+        self._layers = list(zip(self.weights, self.biases, strict=True))
+        return self
+
+
 def squashed_log_prob(eps: Tensor, log_std: Tensor, u: Tensor) -> Tensor:
     """``log pi(a|s)`` of ``a = tanh(u)``, ``u = mean + std * eps`` (SAC paper, App. C, Eq. 21).
 
@@ -58,7 +84,7 @@ def squashed_log_prob(eps: Tensor, log_std: Tensor, u: Tensor) -> Tensor:
     return (gauss - correction).sum(dim=-1)
 
 
-class SquashedGaussianActor(nn.Module):
+class SquashedGaussianActor(_Layers):
     """pi(a|s) = tanh(N(mean(s), std(s))); one head outputs both mean and log std."""
 
     def __init__(
@@ -73,25 +99,22 @@ class SquashedGaussianActor(nn.Module):
         self.act_dim = act_dim
         self.log_std_min, self.log_std_max = log_std_bounds
         sizes = [obs_dim, *hidden_sizes, 2 * act_dim]
-        self.weights = nn.ParameterList()
-        self.biases = nn.ParameterList()
         for fan_in, fan_out in itertools.pairwise(sizes):
-            self.weights.append(
-                nn.Parameter(_uniform_(torch.empty(fan_in, fan_out), fan_in, generator))
+            self._add_layer(
+                _uniform_(torch.empty(fan_in, fan_out), fan_in, generator),
+                _uniform_(torch.empty(fan_out), fan_in, generator),
             )
-            self.biases.append(nn.Parameter(_uniform_(torch.empty(fan_out), fan_in, generator)))
 
     def forward(
         self, obs: Tensor, compute_dtype: torch.dtype = torch.float32
     ) -> tuple[Tensor, Tensor]:
         """Mean and clamped log std of the pre-tanh Gaussian, both fp32, shape (B, act_dim)."""
-        n = len(self.weights)
+        *hidden, (w_out, b_out) = self._layers
         x = _cast(obs, compute_dtype)
-        for i in range(n - 1):
-            w, b = self.weights[i], self.biases[i]
+        for w, b in hidden:
             # In place: addmm's backward needs its inputs, not its output.
             x = torch.addmm(_cast(b, compute_dtype), x, _cast(w, compute_dtype)).relu_()
-        out = torch.addmm(self.biases[n - 1], _cast(x, torch.float32), self.weights[n - 1])
+        out = torch.addmm(b_out, _cast(x, w_out.dtype), w_out)
         mean, log_std = out.split(self.act_dim, dim=-1)
         return mean, log_std.clamp(self.log_std_min, self.log_std_max)
 
@@ -112,8 +135,14 @@ class SquashedGaussianActor(nn.Module):
         mean, _ = self(obs)
         return torch.tanh(mean)
 
+    def explore(self, obs: Tensor, generator: torch.Generator | None) -> Tensor:
+        """A sample ``tanh(mean + std * eps)`` without its log-probability (acting only)."""
+        mean, log_std = self(obs)
+        eps = torch.randn(mean.shape, generator=generator, device=mean.device)
+        return torch.tanh(torch.addcmul(mean, log_std.exp(), eps))
 
-class QEnsemble(nn.Module):
+
+class QEnsemble(_Layers):
     """``n`` independent Q(s, a) MLPs evaluated together (twin Q: ``n = 2``).
 
     Layer ``i`` holds ``weights[i]`` of shape ``(n, in, out)`` and ``biases[i]`` of shape
@@ -130,13 +159,11 @@ class QEnsemble(nn.Module):
         super().__init__()
         self.n = n
         sizes = [in_dim, *hidden_sizes, 1]
-        self.weights = nn.ParameterList()
-        self.biases = nn.ParameterList()
         for fan_in, fan_out in itertools.pairwise(sizes):
-            w = _uniform_(torch.empty(n, fan_in, fan_out), fan_in, generator)
-            b = _uniform_(torch.empty(n, 1, fan_out), fan_in, generator)
-            self.weights.append(nn.Parameter(w))
-            self.biases.append(nn.Parameter(b))
+            self._add_layer(
+                _uniform_(torch.empty(n, fan_in, fan_out), fan_in, generator),
+                _uniform_(torch.empty(n, 1, fan_out), fan_in, generator),
+            )
 
     def forward(
         self,
@@ -150,13 +177,12 @@ class QEnsemble(nn.Module):
         ``obs_act`` (the policy's action in the actor loss), but no weight gradient is
         computed, which saves the two largest matrix products of that backward pass.
         """
-        ws: list[Tensor] = list(self.weights)
-        bs: list[Tensor] = list(self.biases)
+        layers = self._layers
         if detach_params:
-            ws = [w.detach() for w in ws]
-            bs = [b.detach() for b in bs]
+            layers = [(w.detach(), b.detach()) for w, b in layers]
+        *hidden, (w_out, b_out) = layers
         x = _cast(obs_act, compute_dtype).unsqueeze(0).expand(self.n, -1, -1)
-        for w, b in zip(ws[:-1], bs[:-1], strict=True):
+        for w, b in hidden:
             x = torch.baddbmm(_cast(b, compute_dtype), x, _cast(w, compute_dtype)).relu_()
-        q = torch.baddbmm(bs[-1], _cast(x, torch.float32), ws[-1])
+        q = torch.baddbmm(b_out, _cast(x, w_out.dtype), w_out)
         return q.squeeze(-1)

@@ -163,7 +163,7 @@ class SACAgent:
                 if deterministic:
                     a = self.actor.deterministic(o)
                 else:
-                    a, _ = self.actor.sample(o, self._act_gen)
+                    a = self.actor.explore(o, self._act_gen)
                 unit = a[0].cpu().numpy().astype(np.float64)
         return self._act_center + self._act_scale * unit
 

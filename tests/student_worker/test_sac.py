@@ -124,6 +124,13 @@ def test_q_ensemble_members_are_independent_mlps():
     assert not torch.equal(out[0], out[1])  # members are initialised independently
 
 
+def test_module_conversion_keeps_the_layer_cache_in_sync():
+    q = QEnsemble(OBS_DIM + ACT_DIM, (16, 12), _gen()).double()
+    assert all(w is q.weights[i] for i, (w, _) in enumerate(q._layers))
+    x = torch.randn(3, OBS_DIM + ACT_DIM, dtype=torch.float64)
+    assert q(x, torch.float64).dtype == torch.float64
+
+
 def test_detached_critic_passes_gradient_to_the_action_only():
     q = QEnsemble(OBS_DIM + ACT_DIM, (16, 12), _gen())
     x = torch.randn(9, OBS_DIM + ACT_DIM, generator=_gen(7), requires_grad=True)
