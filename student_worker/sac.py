@@ -30,6 +30,7 @@ This module imports neither Ray nor gRPC and has no side effect but
 
 from __future__ import annotations
 
+import copy
 import math
 import os
 from collections.abc import Sequence
@@ -95,9 +96,8 @@ class SACAgent:
         self.device = torch.device(config.device)
         self.compute_dtype = torch.bfloat16 if config.precision == "bf16" else torch.float32
 
-        init_seq, update_seq, act_seq, sample_seq, explore_seq = np.random.SeedSequence(seed).spawn(
-            5
-        )
+        streams = np.random.SeedSequence(seed).spawn(5)
+        init_seq, update_seq, act_seq, sample_seq, explore_seq = streams
         init_gen = torch.Generator().manual_seed(_torch_seed(init_seq))
         self._update_gen = torch.Generator(self.device).manual_seed(_torch_seed(update_seq))
         self._act_gen = torch.Generator(self.device).manual_seed(_torch_seed(act_seq))
@@ -111,9 +111,7 @@ class SACAgent:
             obs_dim, act_dim, hidden, config.log_std_bounds, init_gen
         ).to(self.device)
         self.critic = QEnsemble(obs_dim + act_dim, hidden, init_gen).to(self.device)
-        self.critic_target = QEnsemble(obs_dim + act_dim, hidden, init_gen).to(self.device)
-        self.critic_target.load_state_dict(self.critic.state_dict())
-        self.critic_target.requires_grad_(False)
+        self.critic_target = copy.deepcopy(self.critic).requires_grad_(False)
         self._critic_params: list[Tensor] = list(self.critic.parameters())
         self._target_params: list[Tensor] = list(self.critic_target.parameters())
 
