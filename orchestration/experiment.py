@@ -208,6 +208,7 @@ def _worker_config(
         toy=spec.toy,
         sac={**spec.sac, **({"device": "cuda"} if spec.resources.num_gpus > 0 else {})},
         test_set=spec.test_set,
+        test_tasks=spec.test_tasks,
         num_threads=threads,
     )
     milestone = spec.half if run.condition.algorithm == FIRST_RUN else None

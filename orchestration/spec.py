@@ -137,6 +137,8 @@ class ExperimentSpec:
     """The one seed of the experiment; every other seed is derived from it."""
     test_set: str = "uniform-50"
     """Walker test set (``student_worker.test_sets``); the toy scores its whole grid."""
+    test_tasks: int = 0
+    """Walker: evaluate on the first ``test_tasks`` tasks of the test set (0: all)."""
     resources: Resources = field(default_factory=Resources)
     teacher: str = ""
     """``HOST:PORT`` of a running ``classroom serve``; empty: an embedded server."""
@@ -168,6 +170,8 @@ class ExperimentSpec:
             raise ValueError("seed ids must be >= 0")
         if self.budget < 2:
             raise ValueError(f"budget must be >= 2, got {self.budget}")
+        if self.test_tasks < 0:
+            raise ValueError(f"test_tasks must be >= 0, got {self.test_tasks}")
         if self.eval_every < 1 or self.checkpoint_every < 1:
             raise ValueError("eval_every and checkpoint_every must be >= 1")
         if self.root_seed < 0:
@@ -264,6 +268,7 @@ def spec_from_dict(data: dict[str, Any]) -> ExperimentSpec:
         checkpoint_every=int(data.get("checkpoint_every", max(1, budget // 20))),
         root_seed=int(root_seed),
         test_set=str(data.get("test_set", "uniform-50")),
+        test_tasks=int(data.get("test_tasks", 0)),
         resources=_dataclass_from(Resources, _table(data, "resources"), "resources"),
         teacher=str(data.get("teacher", "")),
         first_run_rho=float(data.get("first_run_rho", 0.1)),
@@ -303,6 +308,7 @@ def spec_to_dict(spec: ExperimentSpec) -> dict[str, Any]:
         "checkpoint_every": spec.checkpoint_every,
         "root_seed": spec.root_seed,
         "test_set": spec.test_set,
+        "test_tasks": spec.test_tasks,
         "teacher": spec.teacher,
         "first_run_rho": spec.first_run_rho,
         "max_restarts": spec.max_restarts,

@@ -50,6 +50,8 @@ class LearnerSpec:
     sac: dict[str, Any] = field(default_factory=dict)
     """SACConfig overrides (walker)."""
     test_set: str = "uniform-50"
+    test_tasks: int = 0
+    """Evaluate on the first ``test_tasks`` tasks of the test set only (0: all of them)."""
     num_threads: int = 1
 
 
@@ -196,28 +198,23 @@ class WalkerLearner:
         return int(seq.generate_state(1)[0])
 
     def run_episode(self, task: np.ndarray) -> tuple[float, int]:
+        from student_worker.sac_loop import run_episode
+
         options = {"stump_height": float(task[0]), "stump_spacing": float(task[1])}
-        obs, _ = self.env.reset(seed=self._episode_seed(), options=options)
-        total, steps, done = 0.0, 0, False
-        agent = self.agent
-        while not done:
-            action = agent.act(obs)
-            next_obs, reward, terminated, truncated, _ = self.env.step(action)
-            done = bool(terminated or truncated)
-            agent.observe(obs, action, float(reward), next_obs, bool(terminated), bool(truncated))
-            obs = next_obs
-            total += float(reward)
-            steps += 1
+        result = run_episode(self.env, self.agent, options=options, seed=self._episode_seed())
         self.episodes += 1
-        return total, steps
+        return result.episode_return, result.length
 
     def evaluate(self) -> dict[str, float]:
-        from student_worker.test_sets import evaluate
+        from student_worker.test_sets import evaluate, load_test_set
 
         def policy(obs: np.ndarray) -> np.ndarray:
             return self.agent.act(obs, deterministic=True)
 
-        result = evaluate(policy, self.eval_env, self.spec.test_set, seed=self.spec.seed)
+        tasks = load_test_set(self.spec.test_set)
+        if self.spec.test_tasks:
+            tasks = tasks[: self.spec.test_tasks]
+        result = evaluate(policy, self.eval_env, tasks, seed=self.spec.seed)
         return {"score": result.percent_mastered, "mean_return": float(np.mean(result.returns))}
 
     def save(self, path: Path) -> None:

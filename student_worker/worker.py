@@ -139,6 +139,10 @@ class StudentWorker:
 
     def __init__(self, num_threads: int = 1, uses_torch: bool = True) -> None:
         limit_threads(max(1, num_threads), include_torch=uses_torch)
+        if uses_torch:
+            from student_worker.heap import retain_freed_heap
+
+            retain_freed_heap()  # SAC's large temporaries stay mapped (see heap.py)
         self.config: WorkerConfig | None = None
         self.run_dir = Path(".")
 
