@@ -27,7 +27,7 @@ import numpy as np
 
 from orchestration.graph import FIRST, RunGraph, Stage
 from orchestration.spec import ExperimentSpec
-from student_worker.worker import CHECKPOINT, PRIOR, STATE, read_metrics
+from student_worker.worker import CHECKPOINT, PRIOR, PROGRESS, STATE, read_metrics
 
 __all__ = ["format_table", "run_scores", "stage_done", "stage_progress", "summarise"]
 
@@ -45,9 +45,14 @@ def _state(run_dir: Path) -> dict[str, Any] | None:
 
 
 def stage_progress(run_dir: Path) -> int:
-    """Budget units the run's last checkpoint holds."""
+    """Budget units the run has spent: its checkpoint, or the worker's fresher report."""
     state = _state(run_dir)
-    return int(state["used"]) if state else 0
+    used = int(state["used"]) if state else 0
+    try:
+        used = max(used, int(json.loads((run_dir / PROGRESS).read_text())["used"]))
+    except (OSError, ValueError, KeyError):
+        pass
+    return used
 
 
 def stage_done(run_dir: Path, stage: Stage) -> bool:

@@ -3,7 +3,10 @@
 It connects to the teacher service (:class:`teacher_service.client.TeacherClient`), runs
 the ``RunEpisodes`` stream (next task in, episode result out), trains its
 :class:`~student_worker.learners.Learner`, evaluates every ``eval_every`` budget units,
-appends metrics to ``metrics.jsonl`` and checkpoints every ``checkpoint_every`` units.
+appends metrics to ``metrics.jsonl`` (and TensorBoard scalars under ``tb/``, see
+:mod:`student_worker.tensorboard`) and checkpoints every ``checkpoint_every`` units.
+TensorBoard files are append-only: after a resume, the replayed evaluations appear again
+at the same steps, with the same values for the toy.
 
 Exactly-once episodes across crashes (the reconciliation of learner and teacher)
 -------------------------------------------------------------------------------
@@ -53,12 +56,16 @@ from student_worker.learners import (
     make_learner,
     readable_dir,
 )
+from student_worker.tensorboard import ScalarWriter
 from teacher_service.threads import limit_threads
 
 __all__ = ["StageResult", "StudentWorker", "WorkerConfig", "read_journal", "read_metrics"]
 
 CHECKPOINT, HALF, PRIOR = "checkpoint", "half", "prior.json"
 JOURNAL, METRICS, STATE, WORKER = "episodes.jsonl", "metrics.jsonl", "state.json", "worker.json"
+PROGRESS, TENSORBOARD = "progress.json", "tb"
+PROGRESS_EVERY_S = 2.0
+"""How often a worker refreshes ``progress.json`` (for the live display only)."""
 
 
 @dataclass(frozen=True)
@@ -83,6 +90,8 @@ class WorkerConfig:
     reconnect_timeout_s: float = 300.0
     """How long to keep retrying a teacher service that went away."""
     rpc_timeout_s: float = 30.0
+    tensorboard: bool = True
+    """Also write the evaluation scalars as TensorBoard event files under ``tb/``."""
     extra: dict[str, Any] = field(default_factory=dict)
     """Free-form labels copied into ``worker.json`` (condition, seed id)."""
 
@@ -268,6 +277,10 @@ class _Loop:
         self.journal = (worker.run_dir / JOURNAL).open("a")
         self.metrics = (worker.run_dir / METRICS).open("a")
         self.started = time.time()
+        self._progress_at = 0.0
+        self.scalars: ScalarWriter | None = None
+        if config.tensorboard:
+            self.scalars = ScalarWriter(worker.run_dir / TENSORBOARD)
 
     def _retrying(self, call: Any) -> Any:
         """``call()``, retried while the teacher service is unavailable."""
@@ -341,6 +354,13 @@ class _Loop:
 
     def _after_episode(self) -> None:
         state, cfg = self.state, self.cfg
+        now = time.monotonic()
+        if now - self._progress_at >= PROGRESS_EVERY_S:
+            self._progress_at = now
+            _write_json(
+                self.worker.run_dir / PROGRESS,
+                {"episodes": state["episodes"], "used": state["used"], "score": state.get("score")},
+            )
         at_milestone = not state["milestone_done"] and state["used"] >= (cfg.milestone_at or 0)
         if state["used"] >= state["next_eval"] or at_milestone:
             self._evaluate()
@@ -361,6 +381,11 @@ class _Loop:
         row = {"episodes": state["episodes"], "used": state["used"], "time": time.time(), **scores}
         self.metrics.write(json.dumps(row) + "\n")
         self.metrics.flush()
+        if self.scalars is not None:
+            for name, value in scores.items():
+                self.scalars.scalar(f"eval/{name}", value, state["used"])
+            self.scalars.scalar("train/episodes", state["episodes"], state["used"])
+            self.scalars.flush()
 
     def _milestone(self) -> None:
         """K/2 of a first run: keep the learner for fine-tuning and export the prior."""
@@ -382,6 +407,8 @@ class _Loop:
         self.worker.checkpoint(self.learner, state)
         self.journal.close()
         self.metrics.close()
+        if self.scalars is not None:
+            self.scalars.close()
 
 
 def _ray_node_id() -> str | None:

@@ -132,3 +132,16 @@ def test_first_run_milestone_keeps_the_half_learner_and_the_prior(service, port,
     assert read_metrics(tmp_path / "second")[0]["score"] == pytest.approx(
         100.0 * float((half > TOY.mastery_threshold).mean())
     )
+
+
+def test_evaluations_are_also_tensorboard_scalars(service, port, tmp_path):
+    from student_worker.tensorboard import read_scalars
+
+    _, client = service
+    client.add_student("toy", "tb", "random", seed=3)
+    StudentWorker(1, False).run(_config(tmp_path, port, "tb", budget=300), 300)
+    (event_file,) = (tmp_path / "tb" / "tb").glob("events.out.tfevents.*")
+    scores = [(step, value) for tag, step, value in read_scalars(event_file) if tag == "eval/score"]
+    metrics = read_metrics(tmp_path / "tb")
+    assert scores == [(r["used"], pytest.approx(r["score"])) for r in metrics]
+    assert [s for s, _ in scores] == [0, 100, 200, 300]
