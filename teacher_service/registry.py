@@ -119,7 +119,6 @@ class _Student:
         self.version = 0
         self.since_snapshot = 0
         self.marker = _marker(teacher)
-        self.last_ticket: Ticket | None = None
         self.deleted = False
 
     # -- mutations (lock held); each returns the store ops it implies --------------
@@ -182,10 +181,26 @@ class _Student:
         )
 
 
-def _marker(teacher: Teacher) -> tuple[int, int | None, int]:
-    """What changes on a refit or a curriculum advance."""
+def _marker(teacher: Teacher) -> tuple[Any, ...]:
+    """What changes on a refit or a curriculum advance (compared after every report).
+
+    ``curriculum_state()`` builds every Gaussian view (about 60 us for ALP-GMM), so the
+    known teachers' counters are read directly; the test suite checks that this agrees
+    with ``curriculum_state()`` for every teacher.
+    """
+    alp_gmm = getattr(teacher, "alp_gmm", teacher)  # AGAIN wraps an ALP-GMM
+    fits = getattr(alp_gmm, "fits", None)
+    curriculum = getattr(teacher, "curriculum", None)
+    index = getattr(curriculum, "index", None)
+    step = getattr(teacher, "step", None)  # the Oracle's position
+    if isinstance(fits, list) and (curriculum is None or isinstance(index, int | np.integer)):
+        return ("fits", len(fits), index)
+    if curriculum is not None and isinstance(index, int | np.integer):
+        return ("in", index)
+    if isinstance(step, int | np.integer):
+        return ("step", step)
     state = teacher.curriculum_state()
-    return state.fit_count, state.in_index, len(state.gaussians)
+    return ("state", state.fit_count, state.in_index, len(state.gaussians))
 
 
 class Registry:
@@ -459,8 +474,9 @@ class Registry:
                     raise NotFoundError(
                         f"task {task_id} was never issued to student {student_id!r}"
                     )
-                # A retry of a report already applied: acknowledge once it is durable.
-                ticket = student.last_ticket
+                # A retry of a report already applied: acknowledge once it is durable,
+                # i.e. once a barrier queued behind the original write has committed.
+                ticket = self.store.submit([])
                 answered = student.answers.get(n)
                 nxt = None
                 if next_task and answered is not None and answered in student.outstanding:
@@ -488,8 +504,7 @@ class Registry:
                 ack = ReportAck(False, student.teacher.episodes, changed, nxt)
                 if changed:
                     student.changed.notify_all()
-        if ticket is not None:
-            self._wait(ticket)
+        self._wait(ticket)
         return ack
 
     def open_student(self, classroom_id: str, student_id: str) -> None:
@@ -613,9 +628,7 @@ class Registry:
             raise UnavailableError(f"the teacher service lost its store: {self._failed}")
 
     def _submit(self, student: _Student, ops: list[Op]) -> Ticket:
-        ticket = self.store.submit(ops)
-        student.last_ticket = ticket
-        return ticket
+        return self.store.submit(ops)
 
     def _wait(self, ticket: Ticket) -> None:
         try:

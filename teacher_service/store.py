@@ -15,9 +15,9 @@ What is stored (schema version 1):
   every refit or curriculum advance, in the same transaction as the report that caused
   it, so replay never re-runs a refit; and one every ``snapshot_every`` events.
 
-Writes go through a single writer thread that *group-commits*: it takes every pending
-write off its queue, runs them in one transaction (each under its own savepoint, so one
-bad write fails alone) and only then wakes their callers. A caller acknowledges nothing
+Writes are *group-committed*: whichever waiting request thread holds the lead takes every
+pending write, runs them in one transaction (each under its own savepoint, so one bad
+write fails alone) and only then wakes their callers. A caller acknowledges nothing
 before :meth:`Ticket.wait` returns.
 
 Durability: WAL mode. With ``sync="normal"`` (the default) a committed transaction
@@ -29,9 +29,9 @@ group commit).
 from __future__ import annotations
 
 import json
-import queue
 import sqlite3
 import threading
+import time
 from collections.abc import Iterator, Sequence
 from dataclasses import dataclass
 from typing import Any
@@ -110,27 +110,50 @@ class EventRow:
 
 
 class Ticket:
-    """A queued write; :meth:`wait` returns once it is committed, or raises."""
+    """A queued write; :meth:`wait` returns once it is committed, or raises.
 
-    __slots__ = ("_done", "error", "ops")
+    Only the thread that submitted a ticket waits on it.
+    """
 
-    def __init__(self, ops: list[Op]) -> None:
+    __slots__ = ("_event", "_promoted", "_store", "done", "error", "ops", "waiting")
+
+    def __init__(self, store: Store, ops: list[Op]) -> None:
+        self._store = store
         self.ops = ops
         self.error: BaseException | None = None
-        self._done = threading.Event()
+        self.done = False
+        self.waiting = False
+        self._promoted = False
+        self._event = threading.Event()
 
     def wait(self, timeout: float | None = None) -> None:
-        if not self._done.wait(timeout):
-            raise StoreError(f"the store did not commit within {timeout} s")
+        deadline = None if timeout is None else time.monotonic() + timeout
+        store = self._store
+        while True:
+            with store._lock:
+                if self.done:
+                    break
+                if store._committing and not self._promoted:
+                    self.waiting = True
+                    lead = False
+                else:  # nobody commits, or the last leader handed over to us
+                    store._committing = True
+                    self._promoted = False
+                    self._event.clear()
+                    lead = True
+            if lead:
+                store._lead()
+                continue
+            remaining = None if deadline is None else max(0.0, deadline - time.monotonic())
+            if not self._event.wait(remaining):
+                raise StoreError(f"the store did not commit within {timeout} s")
         if self.error is not None:
             raise StoreError(f"the store could not commit: {self.error}") from self.error
 
     def _finish(self, error: BaseException | None = None) -> None:
         self.error = error
-        self._done.set()
-
-
-_CLOSE = object()
+        self.done = True
+        self._event.set()
 
 
 class Store:
@@ -150,10 +173,15 @@ class Store:
             self._check_schema()
         except sqlite3.Error as error:
             raise StoreError(f"cannot open the database {path!r}: {error}") from error
-        self._queue: queue.SimpleQueue[Any] = queue.SimpleQueue()
+        # Group commit without a writer thread (leader/follower): a thread that waits
+        # while no commit runs becomes the leader and commits everything pending in its own
+        # thread; threads that wait meanwhile sleep, and one of them leads the next
+        # batch. Uncontended, a write costs no thread hand-off; under load, one
+        # transaction carries many writes.
+        self._lock = threading.Lock()
+        self._pending: list[Ticket] = []
+        self._committing = False
         self._closed = False
-        self._writer = threading.Thread(target=self._write_loop, name="store-writer", daemon=True)
-        self._writer.start()
 
     def _check_schema(self) -> None:
         row = self._conn.execute("SELECT value FROM meta WHERE key='schema_version'").fetchone()
@@ -170,36 +198,38 @@ class Store:
     # -- writing -------------------------------------------------------------------
 
     def submit(self, ops: list[Op]) -> Ticket:
-        """Queue ``ops`` to run in order, atomically; the caller waits on the ticket."""
-        ticket = Ticket(ops)
-        if self._closed:
-            ticket._finish(StoreError("the store is closed"))
-        else:
-            self._queue.put(ticket)
+        """Queue ``ops`` to run in order, atomically; the caller must :meth:`Ticket.wait`.
+
+        Writes commit in the order they were submitted; an empty ``ops`` is a barrier
+        (done once everything submitted before it is committed).
+        """
+        ticket = Ticket(self, ops)
+        with self._lock:
+            if self._closed:
+                ticket._finish(StoreError("the store is closed"))
+            else:
+                self._pending.append(ticket)
         return ticket
 
     def write(self, ops: list[Op], timeout: float | None = None) -> None:
         self.submit(ops).wait(timeout)
 
-    def _write_loop(self) -> None:
-        while True:
-            first = self._queue.get()
-            if first is _CLOSE:
-                return
-            batch: list[Ticket] = [first]
-            closing = False
-            while len(batch) < self.max_batch:
-                try:
-                    item = self._queue.get_nowait()
-                except queue.Empty:
-                    break
-                if item is _CLOSE:
-                    closing = True
-                    break
-                batch.append(item)
+    def _lead(self) -> None:
+        with self._lock:
+            batch = self._pending[: self.max_batch]
+            del self._pending[: self.max_batch]
+        try:
             self._commit(batch)
-            if closing:
-                return
+        finally:
+            with self._lock:
+                # Hand the lead to a thread already waiting on a pending write, if any;
+                # otherwise the next thread to wait takes it.
+                successor = next((t for t in self._pending if t.waiting), None)
+                if successor is not None:
+                    successor._promoted = True
+                    successor._event.set()
+                else:
+                    self._committing = False
 
     def _commit(self, batch: list[Ticket]) -> None:
         conn = self._conn
@@ -207,6 +237,9 @@ class Store:
         try:
             conn.execute("BEGIN IMMEDIATE")
             for ticket in batch:
+                if not ticket.ops:
+                    errors.append(None)
+                    continue
                 conn.execute("SAVEPOINT w")
                 try:
                     for sql, params in ticket.ops:
@@ -228,20 +261,24 @@ class Store:
             ticket._finish(err)
 
     def close(self) -> None:
-        """Commit everything queued, stop the writer and close the file."""
-        if self._closed:
-            return
-        self._closed = True
-        self._queue.put(_CLOSE)
-        self._writer.join()
-        # Anything submitted after the close marker raced with it: fail it explicitly.
+        """Commit everything submitted so far and close the file."""
+        with self._lock:
+            if self._closed:
+                return
+            self._closed = True
         while True:
-            try:
-                item = self._queue.get_nowait()
-            except queue.Empty:
-                break
-            if isinstance(item, Ticket):
-                item._finish(StoreError("the store is closed"))
+            with self._lock:
+                if not self._committing:
+                    if not self._pending:
+                        break
+                    self._committing = True
+                    lead = True
+                else:
+                    lead = False
+            if lead:
+                self._lead()
+            else:
+                time.sleep(0.001)
         self._conn.close()
 
     # -- operations (to pass to submit) ----------------------------------------------

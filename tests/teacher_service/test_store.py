@@ -46,7 +46,7 @@ STUDENTS: list[tuple[str, TeacherSpec, bool]] = [
     ("rand", TeacherSpec("random", 2), False),
     (
         "oracle",
-        TeacherSpec("oracle", 3, {"window": 5, "n_steps": 4, "reward_threshold": 0.3}),
+        TeacherSpec("oracle", 3, {"window": 5, "n_steps": 4, "reward_threshold": 0.01}),
         False,
     ),
     ("inr", TeacherSpec("in-r", 4, {"update_rate": 10, "reward_window": 5}), True),
@@ -207,3 +207,32 @@ def test_delete_removes_everything_and_ids_stay_unique(tmp_path: Path) -> None:
     with sqlite3.connect(db) as conn:
         assert conn.execute("SELECT COUNT(*) FROM events").fetchone() == (1,)
         assert conn.execute("SELECT COUNT(*) FROM students").fetchone() == (1,)
+
+
+@pytest.mark.parametrize(("sid", "spec", "with_prior"), STUDENTS)
+def test_fast_change_marker_agrees_with_curriculum_state(
+    sid: str, spec: TeacherSpec, with_prior: bool, prior: dict
+) -> None:
+    """The registry's cheap refit/advance detector sees exactly what curriculum_state shows."""
+    from teacher_service.registry import _marker
+    from teacher_service.teachers import make_teacher
+
+    teacher = make_teacher(
+        spec.algorithm, SPEC.low, SPEC.high, spec.seed, SPEC.reward_range,
+        prior=prior if with_prior else None, **spec.hyperparameters,
+    )  # fmt: skip
+    assert _marker(teacher)[0] != "state" or spec.algorithm == "random"
+
+    def slow() -> tuple:
+        state = teacher.curriculum_state()
+        return state.fit_count, state.in_index, [g.mean for g in state.gaussians]
+
+    changes = 0
+    for _ in range(120):
+        before_fast, before_slow = _marker(teacher), slow()
+        task = teacher.sample_task()
+        teacher.update(task, reward_of(task) * 1.5)
+        fast_changed = _marker(teacher) != before_fast
+        assert fast_changed == (slow() != before_slow)
+        changes += fast_changed
+    assert changes > 0 or spec.algorithm == "random"

@@ -1,0 +1,359 @@
+"""Load benchmark of the teacher service, beside a plain grpcio echo server.
+
+    .venv/bin/python benchmarks/teacher_service_load.py            # the full run
+    .venv/bin/python benchmarks/teacher_service_load.py --quick    # a smoke run
+
+1. Throughput and latency: ``--students`` concurrent students (64), each a thread with its
+   own RunEpisodes stream, spread over ``--client-processes`` processes, run ALP-GMM
+   against ``classroom serve`` (a separate process, file database, group commit); the
+   teacher's refits (every 250 episodes) fall inside the measured window. The same load
+   runs against an echo server with the same message shapes on the same method, in the
+   same run; the ratio of the two throughputs is the figure to compare.
+2. Restart: a database of ``--restart-students`` x ``--restart-episodes`` ALP-GMM episodes,
+   built in-process through the registry (``--restart-distinct`` real students, copied row
+   by row to the others: same work to reload), then timed: reloading the registry, and a
+   ``classroom serve`` process from start to its first answered call.
+"""
+
+from __future__ import annotations
+
+import argparse
+import multiprocessing as mp
+import os
+import signal
+import sqlite3
+import subprocess
+import sys
+import tempfile
+import threading
+import time
+from collections.abc import Iterator
+from concurrent import futures
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+ROOT = Path(__file__).resolve().parents[1]
+sys.path.insert(0, str(ROOT))
+
+from teacher_service.threads import limit_threads  # noqa: E402
+
+CLASSROOM = "bench"
+LOW, HIGH = [0.0, 0.0], [3.0, 6.0]
+
+
+def reward_of(task: np.ndarray) -> float:
+    """A smooth toy return in [-150, 350]: best near (1, 3)."""
+    return float(-150 + 500 * np.exp(-((task[0] - 1.0) ** 2) - 0.3 * (task[1] - 3.0) ** 2))
+
+
+# -- servers (subprocesses) ------------------------------------------------------------
+
+
+def echo_main(port_file: str) -> None:
+    """A plain grpcio server answering RunEpisodes with a fixed task: the reference."""
+    limit_threads(1, include_torch=False)
+    import grpc
+
+    from teacher_service.api import teacher_pb2 as pb
+
+    def run(requests: Iterator[Any], context: Any) -> Iterator[Any]:
+        episodes = 0
+        for request in requests:
+            if request.WhichOneof("kind") == "result":
+                episodes += 1
+            yield pb.RunEpisodesResponse(
+                task=pb.Task(task_id=f"t1.{episodes}", values=[1.5, 3.0]), episodes=episodes
+            )
+
+    handler = grpc.method_handlers_generic_handler(
+        "classroom.v1.TeacherService",
+        {
+            "RunEpisodes": grpc.stream_stream_rpc_method_handler(
+                run,
+                request_deserializer=pb.RunEpisodesRequest.FromString,
+                response_serializer=pb.RunEpisodesResponse.SerializeToString,
+            )
+        },
+    )
+    server = grpc.server(futures.ThreadPoolExecutor(max_workers=512))
+    server.add_generic_rpc_handlers((handler,))
+    port = server.add_insecure_port("127.0.0.1:0")
+    server.start()
+    Path(port_file).write_text(str(port))
+    stop = threading.Event()
+    signal.signal(signal.SIGTERM, lambda *_: stop.set())
+    stop.wait()
+    server.stop(1).wait()
+
+
+def serve_command(db: Path) -> list[str]:
+    cli = [sys.executable, "-m", "orchestration.cli", "serve"]
+    return [*cli, "--db", str(db), "--address", "127.0.0.1:0"]
+
+
+def start_server(args: list[str]) -> tuple[subprocess.Popen[str], str]:
+    process = subprocess.Popen(
+        args, cwd=ROOT, stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True
+    )
+    assert process.stdout is not None
+    line = process.stdout.readline()
+    if not line.startswith("serving on "):
+        process.kill()
+        raise RuntimeError(f"server did not start: {line!r}")
+    return process, line.split()[2]
+
+
+def stop_server(process: subprocess.Popen[str]) -> None:
+    process.send_signal(signal.SIGTERM)
+    process.communicate(timeout=60)
+
+
+def start_echo() -> tuple[subprocess.Popen[str], str]:
+    with tempfile.TemporaryDirectory() as folder:
+        port_file = Path(folder) / "port"
+        process = subprocess.Popen(
+            [sys.executable, __file__, "--echo-server", str(port_file)], cwd=ROOT, text=True
+        )
+        deadline = time.monotonic() + 60
+        while not port_file.exists() or not port_file.read_text():
+            if time.monotonic() > deadline or process.poll() is not None:
+                raise RuntimeError("echo server did not start")
+            time.sleep(0.05)
+        return process, f"127.0.0.1:{port_file.read_text()}"
+
+
+# -- load (client processes, one thread per student) -----------------------------------
+
+
+def client_main(
+    address: str, students: list[str], warmup: int, episodes: int, start: Any, out: Any
+) -> None:
+    limit_threads(1, include_torch=False)
+    from teacher_service.client import TeacherClient
+
+    results: list[tuple[float, bool]] = []
+    lock = threading.Lock()
+    ready = threading.Barrier(len(students) + 1)
+
+    def student_loop(student: str) -> None:
+        client = TeacherClient(address, timeout=30)
+        own: list[tuple[float, bool]] = []
+        with client.episodes(CLASSROOM, student) as stream:
+            task = stream.first()
+            for _ in range(warmup):
+                task = stream.report(task.task_id, reward_of(task.values))
+            ready.wait()
+            start.wait()
+            for _ in range(episodes):
+                t0 = time.perf_counter()
+                task = stream.report(task.task_id, reward_of(task.values))
+                assert stream.last is not None
+                own.append((time.perf_counter() - t0, stream.last.curriculum_changed))
+        client.close()
+        with lock:
+            results.extend(own)
+
+    threads = [threading.Thread(target=student_loop, args=(s,)) for s in students]
+    for thread in threads:
+        thread.start()
+    ready.wait()
+    out.put(("ready", None))
+    for thread in threads:
+        thread.join()
+    out.put(("done", results))
+
+
+def run_load(address: str, n_students: int, processes: int, warmup: int, episodes: int):
+    ctx = mp.get_context("spawn")
+    start = ctx.Event()
+    out = ctx.Queue()
+    names = [f"s{i:03d}" for i in range(n_students)]
+    workers = [
+        ctx.Process(
+            target=client_main, args=(address, names[p::processes], warmup, episodes, start, out)
+        )
+        for p in range(processes)
+    ]
+    for worker in workers:
+        worker.start()
+    for _ in workers:
+        assert out.get(timeout=600)[0] == "ready"
+    t0 = time.perf_counter()
+    start.set()
+    results: list[tuple[float, bool]] = []
+    for _ in workers:
+        _, chunk = out.get(timeout=1800)
+        results.extend(chunk)
+    elapsed = time.perf_counter() - t0
+    for worker in workers:
+        worker.join()
+    latencies = np.array([r[0] for r in results])
+    refit = np.array([r[1] for r in results], dtype=bool)
+    return {
+        "reports": len(results),
+        "seconds": elapsed,
+        "rate": len(results) / elapsed,
+        "p50_ms": 1e3 * float(np.percentile(latencies[~refit], 50)),
+        "p99_ms": 1e3 * float(np.percentile(latencies[~refit], 99)),
+        "max_ms": 1e3 * float(latencies[~refit].max()),
+        "refits": int(refit.sum()),
+        "refit_p50_ms": 1e3 * float(np.median(latencies[refit])) if refit.any() else float("nan"),
+    }
+
+
+def setup_classroom(address: str, n_students: int, algorithm: str) -> None:
+    from teacher_service.client import TeacherClient
+
+    with TeacherClient(address, timeout=30) as client:
+        client.wait_ready(30)
+        client.create_classroom(CLASSROOM, LOW, HIGH, names=["stump_height", "stump_spacing"])
+        for i in range(n_students):
+            client.add_student(CLASSROOM, f"s{i:03d}", algorithm, seed=i)
+
+
+# -- restart -----------------------------------------------------------------------------
+
+
+def build_restart_db(path: Path, students: int, episodes: int, distinct: int) -> float:
+    """Drive ``distinct`` real ALP-GMM students through the registry, then copy their rows."""
+    from teacher_service.models import ClassroomSpec, TeacherSpec
+    from teacher_service.registry import Registry
+    from teacher_service.store import Store
+
+    t0 = time.perf_counter()
+    registry = Registry(Store(str(path)))
+    registry.create_classroom(ClassroomSpec(CLASSROOM, ("h", "s"), tuple(LOW), tuple(HIGH)))
+    for i in range(distinct):
+        sid = f"s{i:03d}"
+        registry.add_student(CLASSROOM, sid, TeacherSpec("alp-gmm", i))
+        task = registry.sample_task(CLASSROOM, sid)
+        for _ in range(episodes):
+            ack = registry.report_episode(
+                CLASSROOM, sid, task.task_id, reward_of(task.values), None, True
+            )
+            assert ack.next is not None
+            task = ack.next
+    registry.close()
+    with sqlite3.connect(path) as conn:
+        rows = conn.execute("SELECT student_key, spec FROM students ORDER BY 1").fetchall()
+        for i in range(distinct, students):
+            source_key, spec = rows[i % distinct]
+            key = i + 1
+            conn.execute(
+                "INSERT INTO students VALUES (?, ?, ?, ?, NULL)",
+                (key, CLASSROOM, f"s{i:03d}", spec),
+            )
+            conn.execute(
+                "INSERT INTO events SELECT ?, seq, kind, task_n, task, reward, next_n "
+                "FROM events WHERE student_key = ?",
+                (key, source_key),
+            )
+            conn.execute(
+                "INSERT INTO snapshots SELECT ?, seq, state FROM snapshots WHERE student_key = ?",
+                (key, source_key),
+            )
+        conn.execute(
+            "UPDATE meta SET value = ? WHERE key = 'next_student_key'", (str(students + 1),)
+        )
+    return time.perf_counter() - t0
+
+
+def time_restart(path: Path) -> dict[str, float]:
+    from teacher_service.client import TeacherClient
+    from teacher_service.registry import Registry
+    from teacher_service.store import Store
+
+    t0 = time.perf_counter()
+    registry = Registry(Store(str(path)))
+    load_s = time.perf_counter() - t0
+    n = len(registry.get_classroom(CLASSROOM).students)
+    registry.close()
+    t0 = time.perf_counter()
+    process, address = start_server(serve_command(path))
+    with TeacherClient(address, timeout=60) as client:
+        client.get_student(CLASSROOM, "s000")
+    serve_s = time.perf_counter() - t0
+    stop_server(process)
+    return {"students": n, "registry_load_s": load_s, "serve_to_first_answer_s": serve_s}
+
+
+# -- main ----------------------------------------------------------------------------------
+
+
+def main() -> None:
+    parser = argparse.ArgumentParser(description=__doc__.split("\n")[0])
+    parser.add_argument("--students", type=int, default=64)
+    parser.add_argument("--client-processes", type=int, default=2)
+    parser.add_argument("--warmup", type=int, default=50, help="episodes per student, untimed")
+    parser.add_argument("--episodes", type=int, default=450, help="timed episodes per student")
+    parser.add_argument("--algorithm", default="alp-gmm")
+    parser.add_argument("--restart-students", type=int, default=100)
+    parser.add_argument("--restart-episodes", type=int, default=20_000)
+    parser.add_argument("--restart-distinct", type=int, default=1)
+    parser.add_argument("--skip-load", action="store_true")
+    parser.add_argument("--skip-restart", action="store_true")
+    parser.add_argument("--quick", action="store_true", help="small sizes, for a smoke run")
+    parser.add_argument("--echo-server", help=argparse.SUPPRESS)
+    args = parser.parse_args()
+    if args.echo_server:
+        echo_main(args.echo_server)
+        return
+    limit_threads(1, include_torch=False)
+    if args.quick:
+        args.students, args.warmup, args.episodes = 8, 10, 100
+        args.restart_students, args.restart_episodes = 10, 600
+    print(f"machine: {os.cpu_count()} CPUs; client and servers on this machine (loopback)")
+    with tempfile.TemporaryDirectory() as folder:
+        if not args.skip_load:
+            shape = (args.students, args.client_processes, args.warmup, args.episodes)
+            echo, address = start_echo()
+            try:
+                echo_result = run_load(address, *shape)
+            finally:
+                echo.send_signal(signal.SIGTERM)
+                echo.wait(30)
+            db = Path(folder) / "load.db"
+            server, address = start_server(serve_command(db))
+            try:
+                setup_classroom(address, args.students, args.algorithm)
+                result = run_load(address, *shape)
+            finally:
+                stop_server(server)
+            print(
+                f"\nload: {args.students} streaming students ({args.algorithm}), "
+                f"{args.episodes} timed episodes each after {args.warmup} warm-up, "
+                f"{args.client_processes} client processes"
+            )
+            header = f"{'server':<16}{'reports/s':>11}{'p50 ms':>9}{'p99 ms':>9}{'max ms':>9}"
+            print(header + f"{'refits':>8}{'refit p50 ms':>14}")
+            for name, r in (("teacher service", result), ("grpcio echo", echo_result)):
+                print(
+                    f"{name:<16}{r['rate']:>11.0f}{r['p50_ms']:>9.2f}{r['p99_ms']:>9.2f}"
+                    f"{r['max_ms']:>9.2f}{r['refits']:>8}{r['refit_p50_ms']:>14.1f}"
+                )
+            print(
+                f"ratio teacher/echo throughput: {result['rate'] / echo_result['rate']:.2f} "
+                "(p50/p99/max exclude the reports that triggered a refit)"
+            )
+        if not args.skip_restart:
+            db = Path(folder) / "restart.db"
+            build_s = build_restart_db(
+                db, args.restart_students, args.restart_episodes, args.restart_distinct
+            )
+            size_mb = sum(os.path.getsize(p) for p in Path(folder).glob("restart.db*")) / 2**20
+            timing = time_restart(db)
+            print(
+                f"\nrestart: {timing['students']:.0f} students x {args.restart_episodes} "
+                f"episodes ({size_mb:.0f} MiB, built in {build_s:.0f} s)"
+            )
+            print(f"  registry reload (snapshots + log tail): {timing['registry_load_s']:.2f} s")
+            print(
+                f"  classroom serve, start to first answer: "
+                f"{timing['serve_to_first_answer_s']:.2f} s"
+            )
+
+
+if __name__ == "__main__":
+    main()
