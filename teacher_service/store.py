@@ -16,9 +16,10 @@ What is stored (schema version 1):
   it, so replay never re-runs a refit; and one every ``snapshot_every`` events.
 
 Writes are *group-committed*: whichever waiting request thread holds the lead takes every
-pending write, runs them in one transaction (each under its own savepoint, so one bad
-write fails alone) and only then wakes their callers. A caller acknowledges nothing
-before :meth:`Ticket.wait` returns.
+pending write, runs them in one transaction (should one write fail, the batch is rolled
+back and re-run one transaction per write, so that a bad write fails alone) and only
+then wakes their callers. A caller acknowledges nothing before :meth:`Ticket.wait`
+returns.
 
 Durability: WAL mode. With ``sync="normal"`` (the default) a committed transaction
 survives the process being killed (``kill -9``): it is in the WAL file, which the OS
@@ -232,33 +233,35 @@ class Store:
                     self._committing = False
 
     def _commit(self, batch: list[Ticket]) -> None:
+        """One transaction for the whole batch; if it fails, one per write to isolate it."""
+        try:
+            self._transaction([op for ticket in batch for op in ticket.ops])
+        except sqlite3.Error as error:
+            if len(batch) == 1:
+                batch[0]._finish(error)
+                return
+            for ticket in batch:
+                try:
+                    self._transaction(ticket.ops)
+                except sqlite3.Error as single:
+                    ticket._finish(single)
+                else:
+                    ticket._finish()
+            return
+        for ticket in batch:
+            ticket._finish()
+
+    def _transaction(self, ops: list[Op]) -> None:
         conn = self._conn
-        errors: list[BaseException | None] = []
         try:
             conn.execute("BEGIN IMMEDIATE")
-            for ticket in batch:
-                if not ticket.ops:
-                    errors.append(None)
-                    continue
-                conn.execute("SAVEPOINT w")
-                try:
-                    for sql, params in ticket.ops:
-                        conn.execute(sql, params)
-                except sqlite3.Error as error:
-                    conn.execute("ROLLBACK TO w")
-                    errors.append(error)
-                else:
-                    errors.append(None)
-                conn.execute("RELEASE w")
+            for sql, params in ops:
+                conn.execute(sql, params)
             conn.execute("COMMIT")
-        except sqlite3.Error as error:
+        except sqlite3.Error:
             if conn.in_transaction:
                 conn.execute("ROLLBACK")
-            for ticket in batch:
-                ticket._finish(error)
-            return
-        for ticket, err in zip(batch, errors, strict=True):
-            ticket._finish(err)
+            raise
 
     def close(self) -> None:
         """Commit everything submitted so far and close the file."""
