@@ -122,16 +122,20 @@ def run(args: argparse.Namespace) -> int:
 
         token = read_token_file(args.token_file)
     out = args.out or Path("results") / spec.name
-    outcome = run_experiment(
-        spec,
-        RunOptions(
-            out=out,
-            ray_address=args.ray_address,
-            teacher=args.teacher,
-            teacher_token=token,
-            num_cpus=args.num_cpus,
-        ),
-    )
+    try:
+        outcome = run_experiment(
+            spec,
+            RunOptions(
+                out=out,
+                ray_address=args.ray_address,
+                teacher=args.teacher,
+                teacher_token=token,
+                num_cpus=args.num_cpus,
+            ),
+        )
+    except KeyboardInterrupt:
+        print(f"\ninterrupted: run the same command again to resume from {out}/", file=sys.stderr)
+        return 130
     print(outcome.table)
     print(f"\nresults in {out}/ (results.md, results.json, runs/)", file=sys.stderr)
     if outcome.failed:

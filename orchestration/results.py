@@ -72,7 +72,10 @@ def run_scores(run_dir: Path, half: int) -> dict[str, float]:
     if not rows:
         return {"half": math.nan, "final": math.nan, "used": 0}
     at_half = next((r["score"] for r in rows if r["used"] >= half), math.nan)
-    return {"half": float(at_half), "final": float(rows[-1]["score"]), "used": rows[-1]["used"]}
+    scores = {"half": float(at_half), "final": float(rows[-1]["score"]), "used": rows[-1]["used"]}
+    if "mean_return" in rows[-1]:  # the walker: progress shows in returns before mastery
+        scores["final_return"] = float(rows[-1]["mean_return"])
+    return scores
 
 
 def summarise(spec: ExperimentSpec, graph: RunGraph, out: Path) -> dict[str, Any]:
@@ -118,17 +121,25 @@ def format_table(spec: ExperimentSpec, summary: dict[str, Any]) -> str:
 
     reference = values("alp-gmm", "final")
     unit = spec.unit
+    walker = spec.student != "toy"
+    extra_head, extra_rule = (" mean test return at K |", "---|") if walker else ("", "")
     lines = [
         f"| condition | % mastered at K/2 = {spec.half} {unit} | at K = {spec.budget} {unit} "
-        "| seeds |",
-        "|---|---|---|---|",
+        f"|{extra_head} seeds |",
+        f"|---|---|---|{extra_rule}---|",
     ]
     for condition in spec.ordered_conditions():
         label = condition.label
         final = values(label, "final")
         mark = "" if label == "alp-gmm" or reference.size == 0 else _welch_mark(final, reference)
+        extra = ""
+        if walker:
+            rows = summary.get(label, {})
+            returns = np.array([r.get("final_return", math.nan) for r in rows.values()])
+            extra = f" {cell(returns)} |"
         lines.append(
-            f"| {label} | {cell(values(label, 'half'))} | {cell(final, mark)} | {final.size} |"
+            f"| {label} | {cell(values(label, 'half'))} | {cell(final, mark)} |{extra} "
+            f"{final.size} |"
         )
     lines.append("")
     lines.append(

@@ -188,6 +188,31 @@ def reference_out(outcome: ExperimentOutcome) -> str:
     return str(outcome.out)
 
 
+def test_an_interrupted_classroom_run_resumes_where_it_stopped(tmp_path, reference):
+    from orchestration.spec import spec_to_toml
+
+    experiment = tmp_path / "kill.toml"
+    experiment.write_text(spec_to_toml(KILL_SPEC))
+    out = tmp_path / "out"
+    command = [sys.executable, "-m", "orchestration.cli", "run", str(experiment)]
+    command += ["--out", str(out), "--num-cpus", "2"]
+    driver = subprocess.Popen(command, stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
+    try:
+        _wait_for_rows(out / "runs" / "random.s00", 1200)
+        driver.send_signal(signal.SIGINT)
+        assert driver.wait(timeout=120) == 130
+    finally:
+        driver.kill()
+    journal = read_journal(out / "runs" / "random.s00")
+    assert 1200 <= len(journal) < 3000  # stopped mid-run
+    outcome = _run(KILL_SPEC, out)
+    assert outcome.ok, outcome.failed
+    assert outcome.summary == reference.summary
+    assert [r["task"] for r in read_journal(out / "runs" / "random.s00")] == [
+        r["task"] for r in read_journal(Path(reference_out(reference)) / "runs" / "random.s00")
+    ]
+
+
 @pytest.mark.slow
 def test_full_toy_paper_graph_completes(tmp_path):
     spec = load_preset("toy-paper")
