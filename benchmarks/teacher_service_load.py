@@ -88,9 +88,9 @@ def echo_main(port_file: str) -> None:
     server.stop(1).wait()
 
 
-def serve_command(db: Path) -> list[str]:
+def serve_command(db: Path, *extra: str) -> list[str]:
     cli = [sys.executable, "-m", "orchestration.cli", "serve"]
-    return [*cli, "--db", str(db), "--address", "127.0.0.1:0"]
+    return [*cli, "--db", str(db), "--address", "127.0.0.1:0", *extra]
 
 
 def start_server(args: list[str]) -> tuple[subprocess.Popen[str], str]:
@@ -128,7 +128,7 @@ def start_echo() -> tuple[subprocess.Popen[str], str]:
 
 
 def client_main(
-    address: str, students: list[str], warmup: int, episodes: int, start: Any, out: Any
+    address: str, students: list[str], warmups: list[int], episodes: int, start: Any, out: Any
 ) -> None:
     limit_threads(1, include_torch=False)
     from teacher_service.client import TeacherClient
@@ -137,7 +137,7 @@ def client_main(
     lock = threading.Lock()
     ready = threading.Barrier(len(students) + 1)
 
-    def student_loop(student: str) -> None:
+    def student_loop(student: str, warmup: int) -> None:
         client = TeacherClient(address, timeout=30)
         own: list[tuple[float, bool]] = []
         with client.episodes(CLASSROOM, student) as stream:
@@ -155,7 +155,10 @@ def client_main(
         with lock:
             results.extend(own)
 
-    threads = [threading.Thread(target=student_loop, args=(s,)) for s in students]
+    threads = [
+        threading.Thread(target=student_loop, args=(s, w))
+        for s, w in zip(students, warmups, strict=True)
+    ]
     for thread in threads:
         thread.start()
     ready.wait()
@@ -165,14 +168,21 @@ def client_main(
     out.put(("done", results))
 
 
-def run_load(address: str, n_students: int, processes: int, warmup: int, episodes: int):
+def run_load(
+    address: str, n_students: int, processes: int, warmup: int, episodes: int, stagger: int
+):
+    """Each student warms up ``warmup`` + a share of ``stagger`` episodes, so that their
+    refits (every ``stagger`` = fit_rate episodes) are spread in time as they would be for
+    students that did not all start at the same instant."""
     ctx = mp.get_context("spawn")
     start = ctx.Event()
     out = ctx.Queue()
     names = [f"s{i:03d}" for i in range(n_students)]
+    warmups = [warmup + (i * stagger) // n_students for i in range(n_students)]
     workers = [
         ctx.Process(
-            target=client_main, args=(address, names[p::processes], warmup, episodes, start, out)
+            target=client_main,
+            args=(address, names[p::processes], warmups[p::processes], episodes, start, out),
         )
         for p in range(processes)
     ]
@@ -289,6 +299,16 @@ def main() -> None:
     parser.add_argument("--warmup", type=int, default=50, help="episodes per student, untimed")
     parser.add_argument("--episodes", type=int, default=450, help="timed episodes per student")
     parser.add_argument("--algorithm", default="alp-gmm")
+    parser.add_argument(
+        "--stagger",
+        type=int,
+        default=250,
+        help="spread the students' warm-ups over this many episodes (ALP-GMM's fit_rate), "
+        "so that refits are not all simultaneous; 0 puts every student in lock-step",
+    )
+    parser.add_argument(
+        "--refit-workers", type=int, default=1, help="classroom serve --refit-workers"
+    )
     parser.add_argument("--restart-students", type=int, default=100)
     parser.add_argument("--restart-episodes", type=int, default=20_000)
     parser.add_argument("--restart-distinct", type=int, default=1)
@@ -307,7 +327,13 @@ def main() -> None:
     print(f"machine: {os.cpu_count()} CPUs; client and servers on this machine (loopback)")
     with tempfile.TemporaryDirectory() as folder:
         if not args.skip_load:
-            shape = (args.students, args.client_processes, args.warmup, args.episodes)
+            shape = (
+                args.students,
+                args.client_processes,
+                args.warmup,
+                args.episodes,
+                args.stagger,
+            )
             echo, address = start_echo()
             try:
                 echo_result = run_load(address, *shape)
@@ -315,7 +341,9 @@ def main() -> None:
                 echo.send_signal(signal.SIGTERM)
                 echo.wait(30)
             db = Path(folder) / "load.db"
-            server, address = start_server(serve_command(db))
+            server, address = start_server(
+                serve_command(db, "--refit-workers", str(args.refit_workers))
+            )
             try:
                 setup_classroom(address, args.students, args.algorithm)
                 result = run_load(address, *shape)
@@ -323,7 +351,8 @@ def main() -> None:
                 stop_server(server)
             print(
                 f"\nload: {args.students} streaming students ({args.algorithm}), "
-                f"{args.episodes} timed episodes each after {args.warmup} warm-up, "
+                f"{args.episodes} timed episodes each after {args.warmup}+ warm-up "
+                f"(staggered over {args.stagger}), refit workers {args.refit_workers}, "
                 f"{args.client_processes} client processes"
             )
             header = f"{'server':<16}{'reports/s':>11}{'p50 ms':>9}{'p99 ms':>9}{'max ms':>9}"

@@ -52,6 +52,12 @@ def register(subparsers: Any) -> None:
         "--max-workers", type=int, default=512, help="concurrent calls/streams (default 512)"
     )
     parser.add_argument(
+        "--refit-workers",
+        type=int,
+        default=1,
+        help="processes that run ALP-GMM refits off the server's GIL (0: refit in-process)",
+    )
+    parser.add_argument(
         "--grace", type=float, default=5.0, help="seconds running calls get on shutdown"
     )
     parser.set_defaults(handler=run)
@@ -82,6 +88,7 @@ def run(args: argparse.Namespace) -> int:
         tls_cert=tls_cert,
         tls_key=tls_key,
         max_workers=args.max_workers,
+        refit_workers=args.refit_workers,
     )
     stop = threading.Event()
 

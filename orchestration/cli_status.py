@@ -10,6 +10,7 @@ from __future__ import annotations
 
 import argparse
 import json
+import sys
 from typing import Any
 
 __all__ = ["register"]
@@ -37,6 +38,16 @@ def register(subparsers: Any) -> None:
 
 
 def run(args: argparse.Namespace) -> int:
+    from teacher_service.errors import ServiceError
+
+    try:
+        return _run(args)
+    except ServiceError as error:  # the server's answer, e.g. NOT_FOUND or UNAVAILABLE
+        print(f"classroom status: {error}", file=sys.stderr)
+        return 1
+
+
+def _run(args: argparse.Namespace) -> int:
     from teacher_service.auth import read_token_file
     from teacher_service.client import TeacherClient
     from teacher_service.threads import limit_threads

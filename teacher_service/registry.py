@@ -42,6 +42,7 @@ from teacher_service.models import (
     StudentInfo,
     TeacherSpec,
 )
+from teacher_service.offload import RefitPool, will_refit
 from teacher_service.store import ISSUE, REPORT, Op, Store, StudentRow, Ticket
 from teacher_service.teachers import (
     Teacher,
@@ -102,8 +103,10 @@ class _Student:
         prior_origin: str,
         teacher: Teacher,
         recent_kept: int,
+        prior: dict[str, Any] | None = None,
     ) -> None:
         self.key = key
+        self.prior = prior
         self.classroom = classroom
         self.student_id = student_id
         self.spec = spec
@@ -133,9 +136,14 @@ class _Student:
             self.key, self.seq, n, task
         )
 
-    def apply_report(self, n: int, reward: float, next_n: int | None) -> tuple[bool, Op]:
+    def apply_report(
+        self, n: int, reward: float, next_n: int | None, pool: RefitPool | None = None
+    ) -> tuple[bool, Op]:
         task = self.outstanding[n]
-        self.teacher.update(task, reward)  # raises ValueError, changing nothing
+        if pool is not None and will_refit(self.teacher):
+            pool.update(self.teacher, self.build_args(), task, reward)
+        else:
+            self.teacher.update(task, reward)  # raises ValueError, changing nothing
         del self.outstanding[n]
         self.seq += 1
         self.recent.append((task, reward))
@@ -145,6 +153,18 @@ class _Student:
             self.marker = marker
             self.version += 1
         return changed, Store.op_report(self.key, self.seq, n, task, reward, next_n)
+
+    def build_args(self) -> dict[str, Any]:
+        """``make_teacher`` arguments that rebuild this student's teacher."""
+        return {
+            "name": self.spec.algorithm,
+            "low": self.classroom.low,
+            "high": self.classroom.high,
+            "seed": self.spec.seed,
+            "reward_range": self.classroom.reward_range,
+            "prior": self.prior,
+            **self.spec.hyperparameters,
+        }
 
     def snapshot_op(self) -> Op:
         ns = np.array(sorted(self.outstanding), dtype=np.int64)
@@ -206,9 +226,12 @@ def _marker(teacher: Teacher) -> tuple[Any, ...]:
 class Registry:
     """Every classroom and student of one service, backed by one :class:`Store`."""
 
-    def __init__(self, store: Store, limits: Limits | None = None) -> None:
+    def __init__(
+        self, store: Store, limits: Limits | None = None, refit_pool: RefitPool | None = None
+    ) -> None:
         self.store = store
         self.limits = limits or Limits()
+        self.refit_pool = refit_pool
         self._lock = threading.Lock()
         self._classrooms: dict[str, ClassroomSpec] = {}
         self._students: dict[str, dict[str, _Student]] = {}
@@ -246,6 +269,7 @@ class Registry:
             row.spec.get("prior_origin", ""),
             teacher,
             self.limits.recent_kept,
+            row.prior,
         )
         after = 0
         snapshot = self.store.snapshot(row.key)
@@ -427,6 +451,7 @@ class Registry:
                 origin,
                 teacher,
                 self.limits.recent_kept,
+                prior,
             )
             self._students[classroom_id][student_id] = student
             with student.lock:
@@ -490,7 +515,7 @@ class Registry:
                 if next_task:
                     self._check_room(student, reporting=True)
                 answer = student.next_n if next_task else None
-                changed, op = student.apply_report(n, float(reward), answer)
+                changed, op = student.apply_report(n, float(reward), answer, self.refit_pool)
                 ops = [op]
                 nxt = None
                 if answer is not None:
@@ -578,6 +603,8 @@ class Registry:
                 with student.lock:
                     student.changed.notify_all()
         self.store.close()
+        if self.refit_pool is not None:
+            self.refit_pool.close()
 
     # -- helpers -------------------------------------------------------------------------
 

@@ -28,6 +28,7 @@ from teacher_service.api import SERVICE_NAME
 from teacher_service.api import teacher_pb2 as pb
 from teacher_service.auth import BearerTokenInterceptor
 from teacher_service.errors import status_for
+from teacher_service.offload import RefitPool
 from teacher_service.registry import Limits, Registry
 from teacher_service.servicer import TeacherServicer
 from teacher_service.store import Store
@@ -86,6 +87,7 @@ def create_server(
     tls_key: bytes | None = None,
     max_workers: int = 512,
     max_message_bytes: int = DEFAULT_MAX_MESSAGE_BYTES,
+    refit_workers: int = 0,
 ) -> tuple[TeacherServer, int]:
     """Build the service on ``address`` (port 0 picks a free one); returns it and its port.
 
@@ -93,12 +95,15 @@ def create_server(
     student continuing exactly where its last acknowledged request left it. ``token``
     makes every call but health require ``authorization: Bearer <token>``; ``tls_cert``
     and ``tls_key`` (PEM bytes) serve TLS. Each stream holds one of ``max_workers``
-    threads; calls beyond that many are refused with RESOURCE_EXHAUSTED.
+    threads; calls beyond that many are refused with RESOURCE_EXHAUSTED. With
+    ``refit_workers`` > 0, ALP-GMM refits run in that many worker processes
+    (:mod:`teacher_service.offload`) instead of holding the server's GIL.
     """
     if (tls_cert is None) != (tls_key is None):
         raise ValueError("TLS needs both a certificate and its private key")
     if registry is None:
-        registry = Registry(Store(db, sync=sync), limits)
+        pool = RefitPool(refit_workers) if refit_workers > 0 else None
+        registry = Registry(Store(db, sync=sync), limits, refit_pool=pool)
     stopping = threading.Event()
     servicer = TeacherServicer(registry, stopping)
     interceptors = [BearerTokenInterceptor(token)] if token else []

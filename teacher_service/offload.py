@@ -1,0 +1,71 @@
+"""Run the updates that refit an ALP-GMM in worker processes, off the server's GIL.
+
+An ALP-GMM refit (nine scikit-learn fits, ~100-150 ms) is mostly Python code that holds
+the GIL, so inside the server it stalls every other student's requests, not just its own.
+When the next update of a student will refit, the registry hands the teacher's encoded
+state, the task and the return to a worker process, which rebuilds the teacher, applies
+the update and sends the new state back; the server then loads it (a few ms). Teachers
+are deterministic, so the result is bit-for-bit what the in-process update would give;
+the student's lock is held meanwhile, so its own requests still wait their turn.
+"""
+
+from __future__ import annotations
+
+import multiprocessing as mp
+from concurrent.futures import ProcessPoolExecutor
+from typing import Any
+
+import numpy as np
+
+from teacher_service.teachers import Teacher, decode_state, encode_state, make_teacher
+
+__all__ = ["RefitPool", "will_refit"]
+
+
+def will_refit(teacher: Teacher) -> bool:
+    """True when the next ``update`` of ``teacher`` will fit a new GMM."""
+    alp_gmm = getattr(teacher, "alp_gmm", teacher)  # AGAIN wraps an ALP-GMM
+    history = getattr(alp_gmm, "history", None)
+    fit_rate = getattr(alp_gmm, "fit_rate", None)
+    if history is None or not isinstance(fit_rate, int) or fit_rate <= 0:
+        return False
+    return (len(history) + 1) % fit_rate == 0
+
+
+def _init_worker() -> None:
+    from teacher_service.threads import limit_threads
+
+    # The same single BLAS thread as the server: identical floating-point results.
+    limit_threads(1, include_torch=False)
+
+
+def _update(build: dict[str, Any], state: bytes, task: np.ndarray, reward: float) -> bytes:
+    teacher = make_teacher(**build)
+    teacher.load_state_dict(decode_state(state))
+    teacher.update(task, reward)
+    return encode_state(teacher.state_dict())
+
+
+class RefitPool:
+    """``workers`` processes that apply refitting updates."""
+
+    def __init__(self, workers: int = 1) -> None:
+        if workers < 1:
+            raise ValueError(f"a refit pool needs at least one worker, got {workers}")
+        self._pool = ProcessPoolExecutor(
+            max_workers=workers, mp_context=mp.get_context("spawn"), initializer=_init_worker
+        )
+        # Start the workers now (imports take a second or two), not at the first refit.
+        for future in [self._pool.submit(_init_worker) for _ in range(workers)]:
+            future.result()
+
+    def update(
+        self, teacher: Teacher, build: dict[str, Any], task: np.ndarray, reward: float
+    ) -> None:
+        """``teacher.update(task, reward)``, computed in a worker; ValueError leaves it as is."""
+        state = encode_state(teacher.state_dict())
+        new_state = self._pool.submit(_update, build, state, task, reward).result()
+        teacher.load_state_dict(decode_state(new_state))
+
+    def close(self) -> None:
+        self._pool.shutdown(wait=True, cancel_futures=True)

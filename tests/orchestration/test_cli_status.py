@@ -1,0 +1,70 @@
+"""``classroom status`` against a real server: text, JSON and the curriculum plot."""
+
+from __future__ import annotations
+
+import json
+from collections.abc import Iterator
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from orchestration.cli import build_parser, main
+from teacher_service.testing import running_service
+
+
+@pytest.fixture(scope="module")
+def address() -> Iterator[str]:
+    with running_service() as (_, client):
+        client.create_classroom("walker", [0, 0], [3, 6], names=["height", "spacing"])
+        client.add_student(
+            "walker", "s0", "alp-gmm", seed=1, hyperparameters={"fit_rate": 30, "max_components": 4}
+        )
+        client.add_student("walker", "r", "random", seed=2)
+        for student in ("s0", "r"):
+            with client.episodes("walker", student) as stream:
+                task = stream.first()
+                for _ in range(70):
+                    reward = float(300 * np.exp(-((task.values[0] - 1) ** 2)))
+                    task = stream.report(task.task_id, reward)
+        yield client.address
+
+
+def test_lists_classrooms_and_students(address: str, capsys: pytest.CaptureFixture) -> None:
+    assert main(["status", "--address", address]) == 0
+    out = capsys.readouterr().out
+    assert "classroom walker: height in [0, 3], spacing in [0, 6]" in out
+    assert "s0" in out and "alp-gmm" in out and "70" in out
+
+
+def test_student_curriculum_as_json(address: str, capsys: pytest.CaptureFixture) -> None:
+    assert main(["status", "--address", address, "walker", "s0", "--json"]) == 0
+    report = json.loads(capsys.readouterr().out)
+    curriculum = report["curriculum"]
+    assert curriculum["episodes"] == 70 and curriculum["fit_count"] == 2
+    assert curriculum["gaussians"] and all("alp" in g for g in curriculum["gaussians"])
+    assert report["students"][0]["student"] == "s0"
+
+
+def test_plot_draws_the_gaussians(
+    address: str, tmp_path: Path, capsys: pytest.CaptureFixture
+) -> None:
+    path = tmp_path / "curriculum.png"
+    assert main(["status", "--address", address, "walker", "--plot", str(path)]) == 0
+    assert path.read_bytes()[:8] == b"\x89PNG\r\n\x1a\n" and path.stat().st_size > 10_000
+    assert "plot written" in capsys.readouterr().out
+    single = tmp_path / "s0.png"
+    assert main(["status", "--address", address, "walker", "s0", "--plot", str(single)]) == 0
+    assert single.exists()
+
+
+def test_usage_errors(address: str, capsys: pytest.CaptureFixture) -> None:
+    assert main(["status", "--address", address, "--plot", "x.png"]) == 2
+    assert "--plot needs a CLASSROOM" in capsys.readouterr().err
+    assert main(["status", "--address", address, "nope"]) == 1
+    assert "NOT_FOUND: no classroom 'nope'" in capsys.readouterr().err
+
+
+def test_serve_binds_loopback_by_default() -> None:
+    args = build_parser().parse_args(["serve"])
+    assert args.address.startswith("127.0.0.1:") and args.sync == "normal"
