@@ -227,6 +227,7 @@ def setup_classroom(address: str, n_students: int, algorithm: str) -> None:
 
 
 def build_restart_db(path: Path, students: int, episodes: int, distinct: int) -> float:
+    # (episodes includes the tail after the last snapshot; see --restart-tail)
     """Drive ``distinct`` real ALP-GMM students through the registry, then copy their rows."""
     from teacher_service.models import ClassroomSpec, TeacherSpec
     from teacher_service.registry import Registry
@@ -312,6 +313,13 @@ def main() -> None:
     parser.add_argument("--restart-students", type=int, default=100)
     parser.add_argument("--restart-episodes", type=int, default=20_000)
     parser.add_argument("--restart-distinct", type=int, default=1)
+    parser.add_argument(
+        "--restart-tail",
+        type=int,
+        default=249,
+        help="episodes after the last refit/snapshot, replayed at restart (249: the longest "
+        "an ALP-GMM student with fit_rate 250 can need)",
+    )
     parser.add_argument("--skip-load", action="store_true")
     parser.add_argument("--skip-restart", action="store_true")
     parser.add_argument("--quick", action="store_true", help="small sizes, for a smoke run")
@@ -369,13 +377,17 @@ def main() -> None:
         if not args.skip_restart:
             db = Path(folder) / "restart.db"
             build_s = build_restart_db(
-                db, args.restart_students, args.restart_episodes, args.restart_distinct
+                db,
+                args.restart_students,
+                args.restart_episodes + args.restart_tail,
+                args.restart_distinct,
             )
             size_mb = sum(os.path.getsize(p) for p in Path(folder).glob("restart.db*")) / 2**20
             timing = time_restart(db)
             print(
                 f"\nrestart: {timing['students']:.0f} students x {args.restart_episodes} "
-                f"episodes ({size_mb:.0f} MiB, built in {build_s:.0f} s)"
+                f"episodes + {args.restart_tail} to replay after the last snapshot "
+                f"({size_mb:.0f} MiB, built in {build_s:.0f} s)"
             )
             print(f"  registry reload (snapshots + log tail): {timing['registry_load_s']:.2f} s")
             print(

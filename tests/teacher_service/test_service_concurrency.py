@@ -19,7 +19,7 @@ def reward_of(task: np.ndarray) -> float:
 
 
 def test_many_concurrent_streams_stay_deterministic() -> None:
-    n_students, episodes = 24, 60
+    n_students, episodes = 100, 30
     with running_service() as (_, client):
         address = client.address
         client.create_classroom("room", [0, 0], [3, 6], reward_range=(0, 1))
