@@ -306,11 +306,12 @@ class Registry:
                     )
                 student.apply_report(event.task_n, event.reward, event.next_n)
             student.since_snapshot += 1
-        for event in self.store.last_reports(row.key, _ANSWERS_KEPT):
+        last = self.store.last_reports(row.key, max(_ANSWERS_KEPT, self.limits.recent_kept))
+        for event in last[-_ANSWERS_KEPT:]:
             if event.next_n is not None:
                 student.remember_answer(event.task_n, event.next_n)
         student.recent.clear()
-        for event in self.store.last_reports(row.key, self.limits.recent_kept):
+        for event in last[-self.limits.recent_kept :]:
             assert event.reward is not None
             student.recent.append((event.task, event.reward))
         return student
