@@ -10,6 +10,9 @@
    ``benchmarks/sac_speed.py``) on the same tasks with the same seeds, so both do the
    same episodes and gradient steps (every round's student has the same seeds). Rounds
    alternate which side goes first; the median ratio is reported. Target: under 5%.
+   The worker checkpoints far more often here (every ``steps / 2``, plus at its start
+   and end) than any preset does; the cost of one checkpoint is also reported, scaled to
+   ``paper-default``'s interval. (A checkpoint's size grows with the replay buffer.)
 
     python benchmarks/scheduler.py [--part makespan|walker|both] [--seeds 30]
         [--walker-steps 6000] [--rounds 3]
@@ -99,7 +102,7 @@ def walker_overhead(steps: int, rounds: int) -> dict[str, float]:
                 learner=spec,
                 budget=steps,
                 eval_every=10 * steps,
-                checkpoint_every=max(1, steps // 4),
+                checkpoint_every=max(1, steps // 2),
             )
             start = time.perf_counter()
             result = StudentWorker(num_threads=1).run(config, steps)
@@ -109,8 +112,8 @@ def walker_overhead(steps: int, rounds: int) -> dict[str, float]:
             return rate
 
         def run_bare() -> float:
+            start = time.perf_counter()  # building the learner counts on both sides
             learner = WalkerLearner(spec)
-            start = time.perf_counter()
             used = 0
             learner.evaluate()  # the worker scores before and after training too
             for task in tasks:
@@ -118,6 +121,7 @@ def walker_overhead(steps: int, rounds: int) -> dict[str, float]:
             learner.evaluate()
             return used / (time.perf_counter() - start)
 
+        WalkerLearner(spec).evaluate()  # imports and first-touch costs, outside the timing
         for r in range(rounds):
             if r % 2 == 0:  # the bare loop replays round 0's tasks: the worker goes first
                 worker_rate = run_worker(r)
@@ -132,6 +136,20 @@ def walker_overhead(steps: int, rounds: int) -> dict[str, float]:
                 f"  round {r}: worker {worker_rate:.0f} steps/s, bare {bare_rate:.0f} steps/s",
                 file=sys.stderr,
             )
+    # What one checkpoint of a trained learner costs, to scale to a real interval.
+    learner = WalkerLearner(spec)
+    for task in tasks:
+        learner.run_episode(task)
+    with tempfile.TemporaryDirectory() as tmp:
+        costs = []
+        for i in range(3):
+            path = Path(tmp) / f"c{i}"
+            path.mkdir()
+            start = time.perf_counter()
+            learner.save(path)
+            costs.append(time.perf_counter() - start)
+    checkpoint_s = statistics.median(costs)
+    bare = statistics.median(bare_rates)
     ratio = statistics.median(ratios)
     return {
         "env steps per round": steps,
@@ -139,6 +157,11 @@ def walker_overhead(steps: int, rounds: int) -> dict[str, float]:
         "bare SAC loop (steps/s, median)": statistics.median(bare_rates),
         "worker / bare (median of rounds)": ratio,
         "overhead (%)": 100.0 * (1.0 - ratio),
+        "checkpoints per round": 4,
+        f"one checkpoint after {steps} steps (s)": checkpoint_s,
+        "checkpoint cost at paper-default's interval, 250k steps (%)": 100.0
+        * checkpoint_s
+        / (250_000 / bare),
     }
 
 
