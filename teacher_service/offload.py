@@ -11,8 +11,10 @@ the student's lock is held meanwhile, so its own requests still wait their turn.
 
 from __future__ import annotations
 
+import logging
 import multiprocessing as mp
 from concurrent.futures import ProcessPoolExecutor
+from concurrent.futures.process import BrokenProcessPool
 from typing import Any
 
 import numpy as np
@@ -20,6 +22,8 @@ import numpy as np
 from teacher_service.teachers import Teacher, decode_state, encode_state, make_teacher
 
 __all__ = ["RefitPool", "will_refit"]
+
+log = logging.getLogger("teacher_service")
 
 
 def will_refit(teacher: Teacher) -> bool:
@@ -64,7 +68,13 @@ class RefitPool:
     ) -> None:
         """``teacher.update(task, reward)``, computed in a worker; ValueError leaves it as is."""
         state = encode_state(teacher.state_dict())
-        new_state = self._pool.submit(_update, build, state, task, reward).result()
+        try:
+            new_state = self._pool.submit(_update, build, state, task, reward).result()
+        except (BrokenProcessPool, RuntimeError):
+            # A worker died (or the pool is shutting down): refit here rather than fail.
+            log.warning("refit worker unavailable; refitting in the server process")
+            teacher.update(task, reward)
+            return
         teacher.load_state_dict(decode_state(new_state))
 
     def close(self) -> None:
