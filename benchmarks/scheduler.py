@@ -57,6 +57,8 @@ def makespan(seeds: int, cpus: int, verbose: bool) -> dict[str, float]:
         ray.shutdown()
     if not outcome.ok:
         raise RuntimeError(f"toy-paper failed: {outcome.failed}")
+    if verbose:
+        print(outcome.table, file=sys.stderr)
     durations = outcome.durations
     bound = lower_bound(graph, durations, outcome.slots)
     return {
