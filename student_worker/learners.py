@@ -234,4 +234,7 @@ class WalkerLearner:
     def load_initial(self, path: Path) -> None:
         from student_worker.sac_checkpoint import load_pretrained
 
-        self.agent = load_pretrained(path / "sac", replace(self.config), seed=self.spec.seed)
+        # The policy is already trained: no uniform-random warm-up phase, but still
+        # ``update_after`` transitions of the new run before its first gradient step.
+        config = replace(self.config, random_steps=0)
+        self.agent = load_pretrained(path / "sac", config, seed=self.spec.seed)
