@@ -59,9 +59,10 @@ class RefitPool:
         self._pool = ProcessPoolExecutor(
             max_workers=workers, mp_context=mp.get_context("spawn"), initializer=_init_worker
         )
-        # Start the workers now (imports take a second or two), not at the first refit.
-        for future in [self._pool.submit(_init_worker) for _ in range(workers)]:
-            future.result()
+        # Start the workers now (their imports take a second or two, in parallel with the
+        # registry's reload), not at the first refit.
+        for _ in range(workers):
+            self._pool.submit(_init_worker)
 
     def update(
         self, teacher: Teacher, build: dict[str, Any], task: np.ndarray, reward: float
