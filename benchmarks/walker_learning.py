@@ -10,11 +10,13 @@ imported it falls back to Gymnasium's ``BipedalWalker-v3`` and says so.
 Writes ``walker_learning.png`` (test return against env steps, mean over seeds with a
 min-max band per precision, and every training episode's return as faint dots) and
 ``walker_learning.json`` (every number, the config and the environment used) into
-``--out``. Runs go to ``--jobs`` worker processes of one thread each.
+``--out``. Each run also rewrites its own ``run_<precision>_seed<k>.json`` after every
+evaluation, so an interrupted study can still be plotted with ``--plot-only``. Runs go to
+``--jobs`` worker processes of one thread each.
 
     python benchmarks/walker_learning.py [--steps 50000] [--seeds 0,1] [--jobs 2]
         [--precisions fp32,bf16] [--eval-every 5000] [--eval-episodes 3]
-        [--out runs/walker_learning]
+        [--out runs/walker_learning] [--plot-only]
 """
 
 from __future__ import annotations
@@ -56,6 +58,7 @@ def run(job: dict[str, Any]) -> dict[str, Any]:
     limit_threads(1)
     retain_freed_heap()
     precision, seed, steps = job["precision"], job["seed"], job["steps"]
+    partial = Path(job["out"]) / f"run_{precision}_seed{seed}.json"
     env, task, env_name = make_env()
     eval_env, _, _ = make_env()
     config = SACConfig(precision=precision)
@@ -64,6 +67,7 @@ def run(job: dict[str, Any]) -> dict[str, Any]:
     evals: list[tuple[int, float]] = []
     start = time.perf_counter()
     done = 0
+    result: dict[str, Any] = {}
     while done < steps:
         chunk = min(job["eval_every"], steps - done)
         for result in train(env, agent, chunk, seed=seed if done == 0 else None, options=task):
@@ -72,21 +76,24 @@ def run(job: dict[str, Any]) -> dict[str, Any]:
         done += chunk
         returns = evaluate(eval_env, agent, job["eval_episodes"], seed=EVAL_SEED, options=task)
         evals.append((done, float(np.mean(returns))))
+        result = {
+            "precision": precision,
+            "seed": seed,
+            "env": env_name,
+            "config": dataclasses.asdict(config),
+            "episodes": episodes,
+            "evals": evals,
+            "wall_s": time.perf_counter() - start,
+            "grad_steps": agent.grad_steps,
+        }
+        # Written after every evaluation, so that an interrupted run still leaves a curve.
+        partial.write_text(json.dumps(result))
         print(
             f"{precision} seed {seed}: {done} steps, test return {evals[-1][1]:.1f}, "
             f"{time.perf_counter() - start:.0f}s",
             flush=True,
         )
-    return {
-        "precision": precision,
-        "seed": seed,
-        "env": env_name,
-        "config": dataclasses.asdict(config),
-        "episodes": episodes,
-        "evals": evals,
-        "wall_s": time.perf_counter() - start,
-        "grad_steps": agent.grad_steps,
-    }
+    return result
 
 
 def plot(results: list[dict[str, Any]], path: Path, title: str) -> None:
@@ -103,8 +110,9 @@ def plot(results: list[dict[str, Any]], path: Path, title: str) -> None:
         for r in runs:
             ep = np.array(r["episodes"], dtype=float).reshape(-1, 2)
             ax.scatter(ep[:, 0], ep[:, 1], s=3, alpha=0.15, color=color)
-        steps = np.array([s for s, _ in runs[0]["evals"]], dtype=float)
-        curves = np.array([[v for _, v in r["evals"]] for r in runs], dtype=float)
+        n = min(len(r["evals"]) for r in runs)  # interrupted runs may be shorter
+        steps = np.array([s for s, _ in runs[0]["evals"][:n]], dtype=float)
+        curves = np.array([[v for _, v in r["evals"][:n]] for r in runs], dtype=float)
         label = f"{precision} test return (mean of {len(runs)} seeds, band: min-max)"
         ax.plot(steps, curves.mean(0), color=color, lw=2, label=label)
         ax.fill_between(steps, curves.min(0), curves.max(0), color=color, alpha=0.2)
@@ -127,7 +135,18 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--eval-episodes", type=int, default=3)
     parser.add_argument("--jobs", type=int, default=2)
     parser.add_argument("--out", type=Path, default=Path("runs/walker_learning"))
+    parser.add_argument(
+        "--plot-only", action="store_true", help="re-plot the run_*.json files found in --out"
+    )
     args = parser.parse_args(argv)
+    args.out.mkdir(parents=True, exist_ok=True)
+    if args.plot_only:
+        results = [json.loads(p.read_text()) for p in sorted(args.out.glob("run_*.json"))]
+        if not results:
+            print(f"no run_*.json in {args.out}", file=sys.stderr)
+            return 1
+        report(results, args.out)
+        return 0
 
     from teacher_service.threads import limit_threads
 
@@ -139,28 +158,32 @@ def main(argv: list[str] | None = None) -> int:
             "steps": args.steps,
             "eval_every": args.eval_every,
             "eval_episodes": args.eval_episodes,
+            "out": str(args.out),
         }
         for s in args.seeds.split(",")
         for p in args.precisions.split(",")
     ]
     with mp.get_context("spawn").Pool(args.jobs) as pool:
         results = pool.map(run, jobs, chunksize=1)
-    args.out.mkdir(parents=True, exist_ok=True)
-    (args.out / "walker_learning.json").write_text(json.dumps(results, indent=1))
-    env_name = results[0]["env"]
-    plot(results, args.out / "walker_learning.png", f"SAC on {env_name}: fp32 vs bf16")
+    report(results, args.out)
+    return 0
 
-    print(f"\n{env_name}, {args.steps} steps, test return (deterministic policy):\n")
-    print("| precision | seed |  final |   best | wall s |")
-    print("|-----------|------|--------|--------|--------|")
-    for r in results:
+
+def report(results: list[dict[str, Any]], out: Path) -> None:
+    """Write the JSON and the PNG, print the table."""
+    (out / "walker_learning.json").write_text(json.dumps(results, indent=1))
+    env_name = results[0]["env"]
+    plot(results, out / "walker_learning.png", f"SAC on {env_name}: fp32 vs bf16")
+    print(f"\n{env_name}, test return of the deterministic policy:\n")
+    print("| precision | seed |   steps |  final |   best | wall s |")
+    print("|-----------|------|---------|--------|--------|--------|")
+    for r in sorted(results, key=lambda r: (r["precision"], r["seed"])):
         vals = [v for _, v in r["evals"]]
         print(
-            f"| {r['precision']:<9} | {r['seed']:4d} | {vals[-1]:6.1f} | {max(vals):6.1f} "
-            f"| {r['wall_s']:6.0f} |"
+            f"| {r['precision']:<9} | {r['seed']:4d} | {r['evals'][-1][0]:7d} | {vals[-1]:6.1f} "
+            f"| {max(vals):6.1f} | {r['wall_s']:6.0f} |"
         )
-    print(f"\nwrote {args.out / 'walker_learning.png'} and walker_learning.json")
-    return 0
+    print(f"\nwrote {out / 'walker_learning.png'} and walker_learning.json")
 
 
 if __name__ == "__main__":
