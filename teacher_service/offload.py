@@ -61,13 +61,19 @@ class RefitPool:
         )
         # Start the workers now (their imports take a second or two, in parallel with the
         # registry's reload), not at the first refit.
-        for _ in range(workers):
-            self._pool.submit(_init_worker)
+        self._warmups = [self._pool.submit(_init_worker) for _ in range(workers)]
+
+    def ready(self) -> bool:
+        """True once every worker has started (until then, refits run in-process)."""
+        return all(f.done() for f in self._warmups)
 
     def update(
         self, teacher: Teacher, build: dict[str, Any], task: np.ndarray, reward: float
     ) -> None:
         """``teacher.update(task, reward)``, computed in a worker; ValueError leaves it as is."""
+        if not self.ready():  # workers still importing: do not make this student wait
+            teacher.update(task, reward)
+            return
         state = encode_state(teacher.state_dict())
         try:
             new_state = self._pool.submit(_update, build, state, task, reward).result()

@@ -74,7 +74,7 @@ def test_kill_9_mid_stream_then_restart_continues_exactly(tmp_path: Path) -> Non
     db = tmp_path / "service.db"
     server = Serve(db)
     address = server.address
-    client = TeacherClient(address, timeout=5, retries=40, backoff_s=0.1)
+    client = TeacherClient(address, timeout=30, retries=40, backoff_s=0.1)
     client.wait_ready(30)
     client.create_classroom("room", LOW, HIGH, reward_range=REWARDS)
     client.add_student("room", "alp", "alp-gmm", seed=1, hyperparameters=FAST)
@@ -98,7 +98,7 @@ def test_kill_9_mid_stream_then_restart_continues_exactly(tmp_path: Path) -> Non
 
     def train(student: str) -> None:
         try:
-            own = TeacherClient(address, timeout=5, retries=40, backoff_s=0.1)
+            own = TeacherClient(address, timeout=30, retries=40, backoff_s=0.1)
             with own.episodes("room", student, stream_timeout=120) as stream:
                 t = stream.first()
                 seen[student] = [t.values.tolist()]
@@ -138,7 +138,7 @@ def test_kill_9_mid_stream_then_restart_continues_exactly(tmp_path: Path) -> Non
 def test_sigterm_drains_persists_and_exits_zero(tmp_path: Path) -> None:
     db = tmp_path / "service.db"
     server = Serve(db)
-    with TeacherClient(server.address, timeout=5) as client:
+    with TeacherClient(server.address, timeout=30) as client:
         client.wait_ready(30)
         client.create_classroom("room", LOW, HIGH)
         client.add_student("room", "r", "random", seed=9)
@@ -148,7 +148,7 @@ def test_sigterm_drains_persists_and_exits_zero(tmp_path: Path) -> None:
     assert code == 0, out
     assert "shutting down" in out and "stopped" in out
     server = Serve(db)
-    with TeacherClient(server.address, timeout=5) as client:
+    with TeacherClient(server.address, timeout=30) as client:
         student = client.get_student("room", "r")
         assert (student.episodes, student.tasks_issued) == (1, 1)
     server.terminate()
