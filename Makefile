@@ -5,7 +5,7 @@ VENV := .venv
 BIN := $(VENV)/bin
 STAMP := $(VENV)/.installed
 
-.PHONY: test test-slow lint typecheck demo bench clean
+.PHONY: install test test-slow lint typecheck demo toy-protocol proto clean
 
 $(BIN)/python:
 	$(PYTHON) -m venv $(VENV)
@@ -26,13 +26,22 @@ typecheck: $(STAMP)
 	$(BIN)/mypy
 
 test: $(STAMP) lint typecheck
-	$(BIN)/python -m pytest -q
+	$(BIN)/python -m pytest -q --durations=15
 
 test-slow: $(STAMP)
 	$(BIN)/python -m pytest -q -m slow
 
+# The main job on embedded defaults: local Ray, embedded teacher server, SQLite.
 demo: $(STAMP)
+	$(BIN)/classroom run --preset quickstart --out results/quickstart
+
+# The paper's protocol at toy scale, in-process (see README "The toy protocol").
+toy-protocol: $(STAMP)
 	$(BIN)/python benchmarks/toy_teachers.py
+
+# Regenerate the gRPC code from proto/ (a test fails if the committed code drifts).
+proto: $(STAMP)
+	PYTHON=$(CURDIR)/$(BIN)/python proto/generate.sh
 
 clean:
 	rm -rf $(VENV) .pytest_cache .mypy_cache .ruff_cache
