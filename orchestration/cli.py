@@ -10,6 +10,7 @@ import argparse
 import sys
 from collections.abc import Sequence
 
+import orchestration.cli_report as cli_report
 import orchestration.cli_run as cli_run
 import orchestration.cli_serve as cli_serve
 import orchestration.cli_status as cli_status
@@ -17,7 +18,7 @@ import orchestration.cli_teachers as cli_teachers
 
 __all__ = ["build_parser", "main"]
 
-_COMMAND_MODULES = (cli_teachers, cli_serve, cli_status, cli_run)
+_COMMAND_MODULES = (cli_teachers, cli_serve, cli_status, cli_run, cli_report)
 
 
 def build_parser() -> argparse.ArgumentParser:

@@ -137,7 +137,10 @@ def run(args: argparse.Namespace) -> int:
         print(f"\ninterrupted: run the same command again to resume from {out}/", file=sys.stderr)
         return 130
     print(outcome.table)
-    print(f"\nresults in {out}/ (results.md, results.json, runs/)", file=sys.stderr)
+    from orchestration.cli_report import report_after_run
+
+    report_after_run(out)
+    print(f"\nresults in {out}/ (report.md, results.md, results.json, runs/)", file=sys.stderr)
     if outcome.failed:
         print(f"{len(outcome.failed)} stages failed or were skipped:", file=sys.stderr)
         for key, why in sorted(outcome.failed.items()):

@@ -40,6 +40,8 @@ class CurriculumPanel:
     recent_tasks: np.ndarray = field(default_factory=lambda: np.zeros((0, 2)))
     dims: tuple[int, int] = (0, 1)
     """The two task dimensions to draw (x, y)."""
+    tasks_label: str = "recent tasks"
+    """Legend of the scattered tasks (the report draws whole runs' tasks)."""
 
 
 def _ellipse(mean: np.ndarray, cov: np.ndarray, **kwargs: object) -> Ellipse:
@@ -78,7 +80,7 @@ def draw_curriculum(
         )
     tasks = np.asarray(panel.recent_tasks)
     if tasks.size:
-        ax.scatter(tasks[:, x], tasks[:, y], s=4, c="black", alpha=0.5, label="recent tasks")
+        ax.scatter(tasks[:, x], tasks[:, y], s=4, c="black", alpha=0.5, label=panel.tasks_label)
         ax.legend(loc="upper right", fontsize="small")
     ax.set_xlim(panel.low[x], panel.high[x])
     ax.set_ylim(panel.low[y], panel.high[y])

@@ -19,7 +19,6 @@ from __future__ import annotations
 
 import json
 import math
-import warnings
 from pathlib import Path
 from typing import Any
 
@@ -27,6 +26,7 @@ import numpy as np
 
 from orchestration.graph import FIRST, RunGraph, Stage
 from orchestration.spec import ExperimentSpec
+from orchestration.statistics import welch_mark
 from student_worker.worker import CHECKPOINT, PRIOR, PROGRESS, STATE, read_metrics
 
 __all__ = ["format_table", "run_scores", "stage_done", "stage_progress", "summarise"]
@@ -94,16 +94,7 @@ def summarise(spec: ExperimentSpec, graph: RunGraph, out: Path) -> dict[str, Any
 
 def _welch_mark(values: np.ndarray, reference: np.ndarray) -> str:
     """``*`` significantly better than the reference, ``-`` worse (Welch, p < 0.05)."""
-    from scipy import stats
-
-    if values.size < 2 or reference.size < 2 or np.array_equal(values, reference):
-        return ""
-    with warnings.catch_warnings():
-        warnings.simplefilter("ignore", RuntimeWarning)
-        result = stats.ttest_ind(values, reference, equal_var=False)
-    if not np.isfinite(result.pvalue) or result.pvalue >= 0.05:
-        return ""
-    return "*" if values.mean() > reference.mean() else "-"
+    return welch_mark(values, reference)
 
 
 def format_table(spec: ExperimentSpec, summary: dict[str, Any]) -> str:

@@ -1,0 +1,280 @@
+"""The report's figures (PNG, headless): learning curves, final boxes, one curriculum.
+
+Every figure is a :class:`matplotlib.figure.Figure` saved directly (no pyplot, no
+display). Curves and boxes use finished runs only (:class:`orchestration.report.
+FolderReport`); the curriculum is drawn with :mod:`orchestration.drawing`, the module
+``classroom status --plot`` uses.
+"""
+
+from __future__ import annotations
+
+import json
+import math
+from pathlib import Path
+from typing import TYPE_CHECKING
+
+import matplotlib
+import numpy as np
+from matplotlib.figure import Figure
+
+from orchestration.drawing import CurriculumPanel, save_curricula
+from orchestration.graph import Run
+from orchestration.spec import CONDITION_ORDER, FIRST_RUN, Condition
+from orchestration.statistics import sem
+from student_worker.learners import task_space_of
+from student_worker.worker import PRIOR, read_journal, read_metrics
+from teacher_service.teachers import teacher_hyperparameters
+from teacher_service.teachers.base import gaussian_views
+from teacher_service.teachers.prior import Prior
+
+if TYPE_CHECKING:
+    from orchestration.report import FolderReport
+
+__all__ = [
+    "CURRICULUM_NOTE",
+    "CURVE_AXIS_NOTE",
+    "curriculum",
+    "curve",
+    "final_boxes",
+    "learning_curves",
+    "pick_seed",
+]
+
+CURVE_AXIS_NOTE = (
+    "x axis: the total budget spent on the condition. A second run (IN-*, AGAIN-*) starts "
+    "after its K/2 first run, so its curve is offset by K/2 (its own steps + K/2). Lines: "
+    "mean over finished seeds; bands: ± standard error of the mean."
+)
+CURRICULUM_NOTE = (
+    "First figure: the first run's (ALP-GMM) Gaussians at several moments of its K/2, as "
+    "2-sigma ellipses coloured by ALP, with the tasks it sampled just before each fit; then "
+    "the IN list C kept from them by the delta_LP filter. Second figure: where each second "
+    "run's tasks fell, over the IN list its teacher used."
+)
+_MOMENTS = 4
+_MAX_POINTS = 2000
+
+
+def _runs_by_key(report: FolderReport) -> dict[tuple[str, int], Run]:
+    return {(r.condition.label, r.seed_id): r for r in report.graph.runs.values()}
+
+
+def _colour(condition: Condition) -> tuple[float, float, float, float]:
+    colours = matplotlib.colormaps["tab20"]
+    index = CONDITION_ORDER.index(condition)
+    return tuple(colours(index % 20))  # type: ignore[return-value]
+
+
+def curve(report: FolderReport, run: Run) -> tuple[np.ndarray, np.ndarray]:
+    """(total budget, % mastered) of one run's evaluations; second runs offset by K/2."""
+    rows = read_metrics(report.out / "runs" / run.run_id)
+    offset = report.spec.half if run.condition.is_second_run else 0
+    x = np.array([r["used"] + offset for r in rows], dtype=np.float64)
+    y = np.array([r["score"] for r in rows], dtype=np.float64)
+    return x, y
+
+
+def _condition_curve(
+    report: FolderReport, condition: Condition, grid: np.ndarray
+) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """Mean and SEM over finished seeds of the runs interpolated onto ``grid``."""
+    runs = _runs_by_key(report)
+    stacked = []
+    for seed in report.finished_seeds(condition.label):
+        x, y = curve(report, runs[(condition.label, seed)])
+        if x.size == 0:
+            continue
+        # Evaluations land a few steps past each multiple of eval_every (an episode ends
+        # where it ends), so the seeds are put on one grid; NaN outside a run's span.
+        values = np.interp(grid, x, y, left=math.nan, right=math.nan)
+        stacked.append(values)
+    if not stacked:
+        empty = np.full(grid.shape, math.nan)
+        return empty, empty, empty
+    data = np.vstack(stacked)
+    mean = np.array([np.nanmean(c) if np.isfinite(c).any() else math.nan for c in data.T])
+    err = np.array([sem(c) for c in data.T])
+    return grid, mean, err
+
+
+def learning_curves(report: FolderReport, path: Path) -> Path:
+    """Mean ± SEM of % mastered against total budget; fine-tuned runs in a second panel."""
+    spec = report.spec
+    step = max(1, spec.eval_every)
+    grid = np.arange(0, spec.budget + step, step, dtype=np.float64)
+    grid = grid[grid <= spec.budget]
+    if grid[-1] != spec.budget:
+        grid = np.append(grid, float(spec.budget))
+    conditions = spec.ordered_conditions()
+    others = [c for c in conditions if not c.fine_tune]
+    tuned = [c for c in conditions if c.fine_tune]
+    references = [c for c in conditions if not c.is_second_run]
+    panels: list[tuple[str, list[Condition]]] = [("second runs from scratch", others)]
+    if tuned:
+        panels.append(("fine-tuned second runs", [*tuned, *references]))
+    figure = Figure(figsize=(6.5 * len(panels), 4.5), layout="constrained")
+    axes = figure.subplots(1, len(panels), squeeze=False, sharey=True)[0]
+    for ax, (title, members) in zip(axes, panels, strict=True):
+        for condition in members:
+            x, mean, err = _condition_curve(report, condition, grid)
+            keep = np.isfinite(mean)
+            if not keep.any():
+                continue
+            n = len(report.finished_seeds(condition.label))
+            colour = _colour(condition)
+            style = "--" if not condition.is_second_run else "-"
+            ax.plot(x[keep], mean[keep], style, color=colour, label=f"{condition.label} (n={n})")
+            ax.fill_between(
+                x[keep], mean[keep] - err[keep], mean[keep] + err[keep], color=colour, alpha=0.2
+            )
+        ax.axvline(spec.half, color="grey", linewidth=0.8, linestyle=":")
+        ax.set_xlabel(f"total budget ({spec.unit}; second runs offset by K/2 = {spec.half})")
+        ax.set_title(f"{spec.name}: {title}", fontsize="medium")
+        ax.legend(fontsize="x-small", loc="upper left")
+        ax.grid(alpha=0.3)
+    axes[0].set_ylabel("% of test tasks mastered (mean ± s.e.m.)")
+    figure.savefig(path, dpi=110)
+    return path
+
+
+def final_boxes(report: FolderReport, path: Path) -> Path:
+    """A box per condition of the final % mastered over finished seeds."""
+    conditions = [c for c in report.spec.ordered_conditions()]
+    data = [report.values(c.label) for c in conditions]
+    data = [d[np.isfinite(d)] for d in data]
+    figure = Figure(figsize=(7, 0.45 * len(conditions) + 1.5), layout="constrained")
+    ax = figure.subplots()
+    labels = [f"{c.label} (n={d.size})" for c, d in zip(conditions, data, strict=True)]
+    positions = np.arange(len(conditions))[::-1]
+    shown = [(d, p) for d, p in zip(data, positions, strict=True) if d.size]
+    if shown:
+        boxes = ax.boxplot(
+            [d for d, _ in shown],
+            positions=[p for _, p in shown],
+            orientation="horizontal",
+            patch_artist=True,
+            widths=0.6,
+        )
+        colours = [_colour(c) for c, d in zip(conditions, data, strict=True) if d.size]
+        for patch, colour in zip(boxes["boxes"], colours, strict=True):
+            patch.set_facecolor(colour)
+    ax.set_yticks(positions, labels)
+    ax.set_ylim(-0.7, len(conditions) - 0.3)
+    ax.set_xlabel(f"% of test tasks mastered at K = {report.spec.budget} {report.spec.unit}")
+    ax.set_title(f"{report.name}: final performance over seeds", fontsize="medium")
+    reference = report.values(FIRST_RUN)
+    reference = reference[np.isfinite(reference)]
+    if reference.size:
+        ax.axvline(float(np.median(reference)), color="grey", linestyle=":", linewidth=0.8)
+    ax.grid(axis="x", alpha=0.3)
+    figure.savefig(path, dpi=110)
+    return path
+
+
+def _first_run(report: FolderReport, seed: int) -> Run | None:
+    return _runs_by_key(report).get((FIRST_RUN, seed))
+
+
+def pick_seed(report: FolderReport, seed: int | None = None) -> int | None:
+    """``seed`` if its first run exported a prior; by default the first seed whose runs
+    all finished (else the first with a prior); None when no first run has a prior."""
+
+    def has_prior(s: int) -> bool:
+        run = _first_run(report, s)
+        return run is not None and (report.out / "runs" / run.run_id / PRIOR).exists()
+
+    if seed is not None:
+        return seed if has_prior(seed) else None
+    seeds = [s for s in report.spec.seeds if has_prior(s)]
+    for s in seeds:
+        runs = [r for r in report.graph.runs.values() if r.seed_id == s and r.reported]
+        if all(report.finished.get(r.run_id, False) for r in runs):
+            return s
+    return seeds[0] if seeds else None
+
+
+def _delta_lp(report: FolderReport, algorithm: str) -> float:
+    default = teacher_hyperparameters(algorithm).get("delta_lp", 0.1)
+    overrides = report.spec.teacher_hyperparameters.get(algorithm, {})
+    return float(overrides.get("delta_lp", default))
+
+
+def _tasks(rows: list[dict[str, object]]) -> np.ndarray:
+    if not rows:
+        return np.zeros((0, 2))
+    tasks = np.array([r["task"] for r in rows], dtype=np.float64)
+    if len(tasks) > _MAX_POINTS:  # keep the scatter readable and the PNG small
+        tasks = tasks[np.linspace(0, len(tasks) - 1, _MAX_POINTS).astype(int)]
+    return tasks
+
+
+def curriculum(report: FolderReport, seed: int, folder: Path, prefix: str = "") -> list[Path]:
+    """The first run's GMMs at several moments and the IN list, then where the second
+    runs' tasks fell; returns the PNGs written."""
+    first = _first_run(report, seed)
+    if first is None:
+        raise ValueError(f"seed {seed} has no first run")
+    run_dir = report.out / "runs" / first.run_id
+    prior = Prior.from_dict(json.loads((run_dir / PRIOR).read_text()))
+    names, low, high = task_space_of(report.spec.student)
+    journal = read_journal(run_dir)
+    window = max(50, report.spec.half // 10)
+    panels: list[CurriculumPanel] = []
+    if prior.gmms:
+        picks = sorted({round(i) for i in np.linspace(0, len(prior.gmms) - 1, _MOMENTS)})
+        for i in picks:
+            gmm = prior.gmms[i]
+            recent = [r for r in journal if gmm.episode - window < int(r["n"]) <= gmm.episode]
+            panels.append(
+                CurriculumPanel(
+                    title=f"first run (ALP-GMM), fit {i + 1}/{len(prior.gmms)} "
+                    f"at episode {gmm.episode}",
+                    gaussians=gaussian_views(gmm.mixture),
+                    low=low,
+                    high=high,
+                    names=names,
+                    recent_tasks=_tasks(recent),
+                    tasks_label=f"tasks of the last {window} episodes",
+                )
+            )
+    second = [c for c in report.spec.ordered_conditions() if c.is_second_run]
+    shown_delta = _delta_lp(report, second[0].algorithm) if second else 0.1
+    niches = prior.niches(shown_delta)
+    pool = niches.pool()
+    in_views = gaussian_views(pool) if pool is not None else ()
+    panels.append(
+        CurriculumPanel(
+            title=f"IN list C: {len(niches)} of {len(prior.gmms)} GMMs, {len(in_views)} "
+            f"Gaussians with LP > delta_LP = {shown_delta:g}",
+            gaussians=in_views,
+            low=low,
+            high=high,
+            names=names,
+        )
+    )
+    written = [save_curricula(folder / f"{prefix}curriculum_s{seed:02d}.png", panels)]
+    runs = _runs_by_key(report)
+    second_panels = []
+    for condition in second:
+        run = runs.get((condition.label, seed))
+        if run is None:
+            continue
+        rows = read_journal(report.out / "runs" / run.run_id)
+        niches = prior.niches(_delta_lp(report, condition.algorithm))
+        pool = niches.pool()
+        state = "" if report.finished.get(run.run_id) else " (unfinished)"
+        second_panels.append(
+            CurriculumPanel(
+                title=f"{condition.label}: {len(rows)} tasks{state}",
+                gaussians=gaussian_views(pool) if pool is not None else (),
+                low=low,
+                high=high,
+                names=names,
+                recent_tasks=_tasks(rows),
+                tasks_label="second run's tasks",
+            )
+        )
+    if second_panels:
+        path = folder / f"{prefix}second_runs_s{seed:02d}.png"
+        written.append(save_curricula(path, second_panels, columns=4))
+    return written
