@@ -130,7 +130,10 @@ def learning_curves(report: FolderReport, path: Path) -> Path:
         ax.axvline(spec.half, color="grey", linewidth=0.8, linestyle=":")
         ax.set_xlabel(f"total budget ({spec.unit}; second runs offset by K/2 = {spec.half})")
         ax.set_title(f"{spec.name}: {title}", fontsize="medium")
-        ax.legend(fontsize="x-small", loc="upper left")
+        if ax.get_legend_handles_labels()[0]:
+            ax.legend(fontsize="x-small", loc="upper left")
+        else:
+            ax.text(0.5, 0.5, "no finished run yet", ha="center", transform=ax.transAxes)
         ax.grid(alpha=0.3)
     axes[0].set_ylabel("% of test tasks mastered (mean ± s.e.m.)")
     figure.savefig(path, dpi=110)

@@ -40,6 +40,7 @@ __all__ = [
     "build_table",
     "format_report_table",
     "load_folder",
+    "missing_lines",
     "write_report",
 ]
 
@@ -60,8 +61,9 @@ class FolderReport:
     summary: dict[str, dict[str, dict[str, float]]]
     """Condition label -> seed id -> scores (:func:`orchestration.results.run_scores`),
     finished runs only."""
-    missing: dict[str, list[str]] = field(default_factory=dict)
-    """Condition label -> one line per seed that has not finished."""
+    missing: dict[str, dict[int, int]] = field(default_factory=dict)
+    """Condition label -> seed id -> budget units spent (0: not started), for every
+    reported run that has not finished."""
 
     @property
     def name(self) -> str:
@@ -95,17 +97,14 @@ def load_folder(out: str | Path) -> FolderReport:
         for run_id, stages in stages_of.items()
     }
     summary = summarise(spec, graph, out)
-    missing: dict[str, list[str]] = {}
+    missing: dict[str, dict[int, int]] = {}
     for run in graph.runs.values():
-        if not run.reported:
+        if not run.reported or finished[run.run_id]:
             continue
         label = run.condition.label
-        if finished[run.run_id]:
-            continue
         summary.get(label, {}).pop(str(run.seed_id), None)
         used = stage_progress(out / "runs" / run.run_id)
-        state = f"stopped at {used}/{run.budget} {spec.unit}" if used else "not started"
-        missing.setdefault(label, []).append(f"seed {run.seed_id} ({run.run_id}): {state}")
+        missing.setdefault(label, {})[run.seed_id] = used
     return FolderReport(out, spec, graph, finished, summary, missing)
 
 
@@ -209,6 +208,36 @@ def format_report_table(table: Table, fmt: str = "md") -> str:
     raise ValueError(f"--format must be one of {', '.join(FORMATS)}, got {fmt!r}")
 
 
+def _seed_ranges(seeds: list[int]) -> str:
+    """``[0, 1, 2, 5]`` -> ``"0-2, 5"``."""
+    parts: list[list[int]] = []
+    for seed in sorted(seeds):
+        if parts and parts[-1][1] == seed - 1:
+            parts[-1][1] = seed
+        else:
+            parts.append([seed, seed])
+    return ", ".join(f"{a}" if a == b else f"{a}-{b}" for a, b in parts)
+
+
+def missing_lines(report: FolderReport) -> list[str]:
+    """One line per condition with unfinished seeds: which never started, which stopped."""
+    lines = []
+    for label in (c.label for c in CONDITION_ORDER):
+        seeds = report.missing.get(label)
+        if not seeds:
+            continue
+        idle = [s for s, used in seeds.items() if used == 0]
+        parts = [f"seeds {_seed_ranges(idle)} not started"] if idle else []
+        budget = next(r.budget for r in report.graph.runs.values() if r.condition.label == label)
+        parts += [
+            f"seed {s} stopped at {used}/{budget} {report.spec.unit}"
+            for s, used in sorted(seeds.items())
+            if used
+        ]
+        lines.append(f"{label}: " + "; ".join(parts))
+    return lines
+
+
 def _missing_text(reports: list[FolderReport]) -> list[str]:
     lines: list[str] = []
     for report in reports:
@@ -219,11 +248,9 @@ def _missing_text(reports: list[FolderReport]) -> list[str]:
         count = sum(len(v) for v in report.missing.values())
         lines.append(
             f"- `{report.name}`: **partial** — {count} of {total} runs have not finished; "
-            "the table and figures use the finished ones:"
+            "the table and figures use the finished ones. Missing:"
         )
-        for label in (c.label for c in CONDITION_ORDER):
-            for line in report.missing.get(label, []):
-                lines.append(f"  - {label}: {line}")
+        lines += [f"  - {line}" for line in missing_lines(report)]
     return lines
 
 
@@ -234,8 +261,8 @@ class ReportResult:
     """The table in the requested format."""
     report_md: Path
     figures: tuple[Path, ...]
-    missing: dict[str, dict[str, list[str]]]
-    """Folder name -> condition -> missing seeds."""
+    missing: dict[str, dict[str, dict[int, int]]]
+    """Folder name -> condition -> missing seed -> budget units spent."""
     seed: int | None
 
 

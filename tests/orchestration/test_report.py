@@ -122,13 +122,25 @@ def test_partial_experiment_names_what_is_missing(finished, tmp_path):
     result = write_report([out])
     text = (out / "report.md").read_text()
     assert "**partial** — 2 of 10 runs have not finished" in text
-    assert "random: seed 0 (random.s00): not started" in text
-    assert "again-r: seed 0 (again-r.s00): stopped at 60/120 episodes" in text
+    assert "  - again-r: seed 0 stopped at 60/120 episodes\n" in text
+    assert "  - random: seeds 0 not started\n" in text
     rows = dict(zip(result.table.rows, result.table.cells, strict=True))
     assert rows["random"][0].n == 1 and rows["again-r"][0].n == 1
-    assert result.missing["toy-report"]["random"] == ["seed 0 (random.s00): not started"]
+    assert result.missing["toy-report"]["random"] == {0: 0}
     # Seed 0 is incomplete, so the curriculum drawn by default is seed 1's.
     assert result.seed == 1
+
+
+def test_nothing_run_yet_lists_seed_ranges(finished, tmp_path):
+    out = tmp_path / "fresh"
+    out.mkdir()
+    shutil.copy(finished / "experiment.toml", out)
+    result = write_report([out])
+    text = (out / "report.md").read_text()
+    assert "**partial** — 10 of 10 runs have not finished" in text
+    assert "  - oracle: seeds 0-1 not started\n" in text
+    assert result.seed is None and "no curriculum to draw" in text
+    assert (out / "figures" / "curves.png").exists()
 
 
 def test_not_an_experiment_folder(tmp_path, capsys):
