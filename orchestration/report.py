@@ -299,11 +299,12 @@ def write_report(
         curves = figures.learning_curves(report, plot_dir / f"{prefix}curves.png")
         box = figures.final_boxes(report, plot_dir / f"{prefix}final_box.png")
         written += [curves, box]
+        h = "####" if several else "###"
         part = [
-            heading + "#### Learning curves\n",
+            heading + f"{h} Learning curves\n",
             f"![learning curves]({_link(curves, home)})\n",
             figures.CURVE_AXIS_NOTE + "\n",
-            "#### Final performance\n",
+            f"{h} Final performance\n",
             f"![final performance]({_link(box, home)})\n",
         ]
         picked = figures.pick_seed(report, seed)
@@ -317,7 +318,7 @@ def write_report(
             chosen_seed = picked if chosen_seed is None else chosen_seed
             drawn = figures.curriculum(report, picked, plot_dir, prefix)
             written += drawn
-            part.append(f"#### Curriculum of seed {picked}\n")
+            part.append(f"{h} Curriculum of seed {picked}\n")
             part.append(figures.CURRICULUM_NOTE + "\n")
             part += [f"![{p.stem}]({_link(p, home)})\n" for p in drawn]
         sections.append("\n".join(part))

@@ -146,3 +146,13 @@ def test_nothing_run_yet_lists_seed_ranges(finished, tmp_path):
 def test_not_an_experiment_folder(tmp_path, capsys):
     assert main(["report", str(tmp_path)]) == 2
     assert "no experiment.toml" in capsys.readouterr().err
+
+
+def test_the_end_of_classroom_run_writes_the_report_and_never_fails(finished, tmp_path, capsys):
+    from orchestration.cli_report import report_after_run
+
+    out = _copy(finished, tmp_path / "run")
+    report_after_run(out)
+    assert (out / "report.md").exists() and (out / "figures" / "curves.png").exists()
+    report_after_run(tmp_path / "nothing-here")  # warns only: the results are on disk
+    assert "report not written" in capsys.readouterr().err
