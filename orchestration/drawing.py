@@ -42,6 +42,8 @@ class CurriculumPanel:
     """The two task dimensions to draw (x, y)."""
     tasks_label: str = "recent tasks"
     """Legend of the scattered tasks (the report draws whole runs' tasks)."""
+    mark_means: bool = False
+    """Also mark each Gaussian's mean (narrow IN niches are thinner than a line)."""
 
 
 def _ellipse(mean: np.ndarray, cov: np.ndarray, **kwargs: object) -> Ellipse:
@@ -79,8 +81,14 @@ def draw_curriculum(
             )
         )
     tasks = np.asarray(panel.recent_tasks)
+    if panel.mark_means and panel.gaussians:
+        means = np.array([[g.mean[x], g.mean[y]] for g in panel.gaussians])
+        ax.scatter(
+            means[:, 0], means[:, 1], marker="x", s=30, c="red", zorder=3, label="Gaussian means"
+        )
     if tasks.size:
         ax.scatter(tasks[:, x], tasks[:, y], s=4, c="black", alpha=0.5, label=panel.tasks_label)
+    if tasks.size or (panel.mark_means and panel.gaussians):
         ax.legend(loc="upper right", fontsize="small")
     ax.set_xlim(panel.low[x], panel.high[x])
     ax.set_ylim(panel.low[y], panel.high[y])

@@ -253,6 +253,7 @@ def curriculum(report: FolderReport, seed: int, folder: Path, prefix: str = "") 
             low=low,
             high=high,
             names=names,
+            mark_means=True,
         )
     )
     written = [save_curricula(folder / f"{prefix}curriculum_s{seed:02d}.png", panels)]
@@ -275,6 +276,7 @@ def curriculum(report: FolderReport, seed: int, folder: Path, prefix: str = "") 
                 names=names,
                 recent_tasks=_tasks(rows),
                 tasks_label="second run's tasks",
+                mark_means=True,
             )
         )
     if second_panels:
