@@ -7,13 +7,24 @@ twin-Q trick run as one batched matrix product per layer (``baddbmm``) instead o
 separate networks: half the operator launches, and one contiguous weight block per layer
 for the optimiser.
 
-Mixed precision: ``compute_dtype`` is the dtype of the *hidden-layer* products. Inputs and
+Mixed precision: ``compute_dtype`` is the dtype of the matrix products. Inputs and
 weights are cast to it on the fly (the fp32 parameters stay the masters and receive fp32
-gradients through the cast), while the output layers run in fp32: a Q value of 100 in
-bfloat16 has a resolution of 0.5, far coarser than one step's reward, and rounding the
-policy mean/log-std would bias the log-probabilities. Explicit casts are used rather than
-``torch.autocast`` for that reason, and because autocast caches the cast weights for the
-whole context, which would go stale across an optimiser step.
+gradients through the casts). Two places keep more precision than a plain bf16 network
+(``torch.autocast``) would:
+
+* the Q output: a Q value of 100 rounded to bfloat16 (8 significant bits) is off by up
+  to 0.25, more than one step's reward, and that noise would enter every TD error. The
+  last layer (300 -> 1) therefore multiplies in bf16 but sums in fp32 and adds an fp32
+  bias (:class:`_Bf16ProductsFp32Sum`): about 1e-3 absolute error at Q ~ 80 instead of
+  0.1, at a fraction of the cost of casting the activations back to fp32;
+* losses, targets, log-probabilities and everything after the networks stay fp32.
+
+The policy head runs in bf16 and is cast to fp32: its outputs are O(1) means and log
+stds, whose rounding moves an action by ~0.4% of its size and is consistent between the
+sample and its log-probability, so nothing is biased. Explicit casts are used rather than
+``torch.autocast`` for the Q head's sake, and because autocast caches cast weights for the
+whole context, which would go stale across an optimiser step; :meth:`_Layers.cast`
+instead makes one differentiable cast per step that several passes can share.
 
 Initialisation is PyTorch's ``nn.Linear`` default, ``U(-1/sqrt(fan_in), 1/sqrt(fan_in))``
 for weights and biases, drawn from an explicit ``torch.Generator`` so that networks depend
@@ -46,6 +57,39 @@ def _cast(t: Tensor, dtype: torch.dtype) -> Tensor:
     return t if t.dtype == dtype else t.to(dtype)
 
 
+def _relu_(x: Tensor) -> Tensor:
+    """In-place ReLU (``addmm``'s backward needs its inputs, not this output)."""
+    if x.dtype == torch.bfloat16:
+        out = _Bf16ReLU.apply(x)
+        assert isinstance(out, Tensor)
+        return out
+    return x.relu_()
+
+
+class _Bf16ReLU(torch.autograd.Function):
+    """ReLU of a bfloat16 tensor computed on its int16 bit pattern; exact.
+
+    A bf16 number is positive exactly when its bits, read as an int16, are positive
+    (sign bit clear, not zero), so ``clamp_min(0)`` on the int16 view is ReLU, and the
+    backward mask is ``threshold_backward`` on int16 views (bit-identical gradients; the
+    only difference from ``torch.relu`` is ReLU(-0.0) = +0.0). Integer kernels skip the
+    bf16 <-> fp32 conversions of the float ones: 1.5-2x faster on this CPU.
+    """
+
+    @staticmethod
+    def forward(ctx: Any, x: Tensor) -> Tensor:
+        x.view(torch.int16).clamp_min_(0)
+        ctx.mark_dirty(x)
+        ctx.save_for_backward(x)
+        return x
+
+    @staticmethod
+    def backward(ctx: Any, g: Tensor) -> Tensor:
+        (out,) = ctx.saved_tensors
+        g16 = g.contiguous().view(torch.int16)
+        return torch.ops.aten.threshold_backward(g16, out.view(torch.int16), 0).view(g.dtype)
+
+
 class _Layers(nn.Module):
     """``weights[i]``, ``biases[i]`` per layer, plus a plain list of them for the hot path.
 
@@ -64,6 +108,19 @@ class _Layers(nn.Module):
         self.weights.append(nn.Parameter(w))
         self.biases.append(nn.Parameter(b))
         self._layers = list(zip(self.weights, self.biases, strict=True))
+
+    def cast(self, dtype: torch.dtype, detach: bool = False) -> list[tuple[Tensor, Tensor]]:
+        """``(weight, bias)`` per layer in ``dtype``; differentiable unless ``detach``.
+
+        Weights only change at an optimiser step, so one cast serves every pass between
+        two steps (the actor's two passes of an update share one).
+        """
+        layers = self._layers
+        if detach:
+            layers = [(w.detach(), b.detach()) for w, b in layers]
+        if dtype == torch.float32:
+            return list(layers)
+        return [(w.to(dtype), b.to(dtype)) for w, b in layers]
 
     def _apply(self, fn: Any, recurse: bool = True) -> _Layers:
         super()._apply(fn, recurse)
@@ -106,15 +163,17 @@ class SquashedGaussianActor(_Layers):
             )
 
     def forward(
-        self, obs: Tensor, compute_dtype: torch.dtype = torch.float32
+        self, obs: Tensor, layers: Sequence[tuple[Tensor, Tensor]] | None = None
     ) -> tuple[Tensor, Tensor]:
-        """Mean and clamped log std of the pre-tanh Gaussian, both fp32, shape (B, act_dim)."""
-        *hidden, (w_out, b_out) = self._layers
-        x = _cast(obs, compute_dtype)
+        """Mean and clamped log std of the pre-tanh Gaussian, both fp32, shape (B, act_dim).
+
+        ``layers`` (from :meth:`cast`) sets the compute dtype; default: fp32 parameters.
+        """
+        *hidden, (w_out, b_out) = self._layers if layers is None else layers
+        x = _cast(obs, w_out.dtype)
         for w, b in hidden:
-            # In place: addmm's backward needs its inputs, not its output.
-            x = torch.addmm(_cast(b, compute_dtype), x, _cast(w, compute_dtype)).relu_()
-        out = torch.addmm(b_out, _cast(x, w_out.dtype), w_out)
+            x = _relu_(torch.addmm(b, x, w))
+        out = _cast(torch.addmm(b_out, x, w_out), torch.float32)
         mean, log_std = out.split(self.act_dim, dim=-1)
         return mean, log_std.clamp(self.log_std_min, self.log_std_max)
 
@@ -122,10 +181,10 @@ class SquashedGaussianActor(_Layers):
         self,
         obs: Tensor,
         generator: torch.Generator | None,
-        compute_dtype: torch.dtype = torch.float32,
+        layers: Sequence[tuple[Tensor, Tensor]] | None = None,
     ) -> tuple[Tensor, Tensor]:
         """Reparameterised ``a = tanh(mean + std * eps)`` in [-1, 1] and its log-probability."""
-        mean, log_std = self(obs, compute_dtype)
+        mean, log_std = self(obs, layers)
         eps = torch.randn(mean.shape, generator=generator, device=mean.device)
         u = torch.addcmul(mean, log_std.exp(), eps)
         return torch.tanh(u), squashed_log_prob(eps, log_std, u)
@@ -168,21 +227,56 @@ class QEnsemble(_Layers):
     def forward(
         self,
         obs_act: Tensor,
-        compute_dtype: torch.dtype = torch.float32,
-        detach_params: bool = False,
+        layers: Sequence[tuple[Tensor, Tensor]] | None = None,
     ) -> Tensor:
         """Q values of every member, shape ``(n, B)``, fp32.
 
-        ``detach_params=True`` evaluates with detached weights: gradients still flow to
-        ``obs_act`` (the policy's action in the actor loss), but no weight gradient is
+        ``layers`` (from :meth:`cast`) sets the compute dtype; default: fp32 parameters.
+        ``cast(dtype, detach=True)`` evaluates with detached weights: gradients still flow
+        to ``obs_act`` (the policy's action in the actor loss), but no weight gradient is
         computed, which saves the two largest matrix products of that backward pass.
         """
-        layers = self._layers
-        if detach_params:
-            layers = [(w.detach(), b.detach()) for w, b in layers]
-        *hidden, (w_out, b_out) = layers
-        x = _cast(obs_act, compute_dtype).unsqueeze(0).expand(self.n, -1, -1)
+        *hidden, (w_out, b_out) = self._layers if layers is None else layers
+        x = _cast(obs_act, hidden[0][0].dtype).unsqueeze(0).expand(self.n, -1, -1)
         for w, b in hidden:
-            x = torch.baddbmm(_cast(b, compute_dtype), x, _cast(w, compute_dtype)).relu_()
-        q = torch.baddbmm(b_out, _cast(x, w_out.dtype), w_out)
-        return q.squeeze(-1)
+            x = _relu_(torch.baddbmm(b, x, w))
+        if x.dtype == w_out.dtype:
+            return torch.baddbmm(b_out, x, w_out).squeeze(-1)
+        q = _Bf16ProductsFp32Sum.apply(x, w_out, b_out)
+        assert isinstance(q, Tensor)
+        return q
+
+    def cast(self, dtype: torch.dtype, detach: bool = False) -> list[tuple[Tensor, Tensor]]:
+        """As :meth:`_Layers.cast`, but the output layer stays fp32 (see the module doc)."""
+        layers = super().cast(dtype, detach)
+        w_out, b_out = self._layers[-1]
+        layers[-1] = (w_out.detach(), b_out.detach()) if detach else (w_out, b_out)
+        return layers
+
+
+class _Bf16ProductsFp32Sum(torch.autograd.Function):
+    """``q = h @ w + b`` for a width-1 output: products in ``h``'s dtype, sum and bias fp32.
+
+    Shapes: ``h (n, B, K)`` (bf16), ``w (n, K, 1)``, ``b (n, 1, 1)`` (fp32) -> ``q (n, B)``.
+    A bf16 matrix product would round ``q`` itself to 8 significant bits; here only the K
+    products are rounded and their errors average out in the fp32 sum. The backward pass
+    stays in ``h``'s dtype (gradients tolerate bf16 rounding) and never materialises an
+    fp32 copy of ``h``.
+    """
+
+    @staticmethod
+    def forward(ctx: Any, h: Tensor, w: Tensor, b: Tensor) -> Tensor:
+        w_row = w.transpose(1, 2).to(h.dtype)  # (n, 1, K)
+        ctx.save_for_backward(h, w_row)
+        return torch.mul(h, w_row).sum(-1, dtype=torch.float32) + b.squeeze(-1)
+
+    @staticmethod
+    def backward(ctx: Any, g: Tensor) -> tuple[Tensor | None, Tensor | None, Tensor | None]:
+        h, w_row = ctx.saved_tensors
+        g_low = g.to(h.dtype).unsqueeze(-1)  # (n, B, 1)
+        grad_h = torch.mul(g_low, w_row) if ctx.needs_input_grad[0] else None
+        grad_w = None
+        if ctx.needs_input_grad[1]:
+            grad_w = torch.bmm(h.transpose(1, 2), g_low).to(torch.float32)
+        grad_b = g.sum(1).view(-1, 1, 1) if ctx.needs_input_grad[2] else None
+        return grad_h, grad_w, grad_b

@@ -210,16 +210,20 @@ class SACAgent:
         alpha: Tensor | float = (
             self.log_alpha.detach().exp() if self.log_alpha is not None else cfg.ent_coef
         )
+        # One differentiable cast of the actor serves its two passes (the actor does not
+        # change before its own step); the critics are cast again after their step.
+        actor_layers = self.actor.cast(dt)
 
-        y = self.soft_target(b, alpha)
-        q = self.critic(b.obs_act, dt)
+        y = self.soft_target(b, alpha, actor_layers)
+        q = self.critic(b.obs_act, self.critic.cast(dt))
         critic_loss = (q - y).square().mean(dim=1).sum()
         self.critic_optim.zero_grad(set_to_none=True)
         critic_loss.backward()
         self.critic_optim.step()
 
-        a_pi, logp = self.actor.sample(b.obs, self._update_gen, dt)
-        q_pi = self.critic(torch.cat((b.obs, a_pi), dim=1), dt, detach_params=True).amin(0)
+        a_pi, logp = self.actor.sample(b.obs, self._update_gen, actor_layers)
+        frozen_critic = self.critic.cast(dt, detach=True)
+        q_pi = self.critic(torch.cat((b.obs, a_pi), dim=1), frozen_critic).amin(0)
         actor_loss = (alpha * logp - q_pi).mean()
         self.actor_optim.zero_grad(set_to_none=True)
         actor_loss.backward()
@@ -239,16 +243,24 @@ class SACAgent:
         self._metrics = metrics
 
     @torch.no_grad()
-    def soft_target(self, b: Batch, alpha: Tensor | float) -> Tensor:
+    def soft_target(
+        self,
+        b: Batch,
+        alpha: Tensor | float,
+        actor_layers: Sequence[tuple[Tensor, Tensor]] | None = None,
+    ) -> Tensor:
         """``y = r + gamma (1 - terminated) (min_k Q_targ_k(s', a') - alpha log pi(a'|s'))``.
 
         Draws ``a' ~ pi(.|s')`` from the update generator. Only ``terminated`` cancels the
         bootstrap: a truncated transition is stored as non-terminal.
         """
         dt = self.compute_dtype
-        next_a, next_logp = self.actor.sample(b.next_obs, self._update_gen, dt)
-        q_next = self.critic_target(torch.cat((b.next_obs, next_a), dim=1), dt).amin(0)
-        soft_value = q_next - alpha * next_logp
+        if actor_layers is None:
+            actor_layers = self.actor.cast(dt)
+        next_a, next_logp = self.actor.sample(b.next_obs, self._update_gen, actor_layers)
+        target_layers = self.critic_target.cast(dt)
+        q_next = self.critic_target(torch.cat((b.next_obs, next_a), dim=1), target_layers)
+        soft_value = q_next.amin(0) - alpha * next_logp
         return b.reward + self.config.gamma * (1.0 - b.terminated) * soft_value
 
     def metrics(self) -> dict[str, float]:

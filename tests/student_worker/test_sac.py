@@ -128,13 +128,13 @@ def test_module_conversion_keeps_the_layer_cache_in_sync():
     q = QEnsemble(OBS_DIM + ACT_DIM, (16, 12), _gen()).double()
     assert all(w is q.weights[i] for i, (w, _) in enumerate(q._layers))
     x = torch.randn(3, OBS_DIM + ACT_DIM, dtype=torch.float64)
-    assert q(x, torch.float64).dtype == torch.float64
+    assert q(x).dtype == torch.float64
 
 
 def test_detached_critic_passes_gradient_to_the_action_only():
     q = QEnsemble(OBS_DIM + ACT_DIM, (16, 12), _gen())
     x = torch.randn(9, OBS_DIM + ACT_DIM, generator=_gen(7), requires_grad=True)
-    q(x, detach_params=True).sum().backward()
+    q(x, q.cast(torch.float32, detach=True)).sum().backward()
     assert all(p.grad is None for p in q.parameters())
     g_detached = x.grad.clone()
     x.grad = None
@@ -142,15 +142,40 @@ def test_detached_critic_passes_gradient_to_the_action_only():
     torch.testing.assert_close(x.grad, g_detached)
 
 
-def test_bf16_hidden_layers_stay_close_to_fp32_and_outputs_are_fp32():
+def test_bf16_networks_stay_close_to_fp32_and_outputs_are_fp32():
     q = QEnsemble(OBS_DIM + ACT_DIM, (64, 64), _gen())
     x = torch.randn(32, OBS_DIM + ACT_DIM, generator=_gen(8))
-    full, half = q(x), q(x, torch.bfloat16)
+    full, half = q(x), q(x, q.cast(torch.bfloat16))
     assert half.dtype == torch.float32
     torch.testing.assert_close(half, full, rtol=0.05, atol=0.05)
     actor = SquashedGaussianActor(OBS_DIM, ACT_DIM, (64, 64), (-20.0, 2.0), _gen())
-    mean, log_std = actor(x[:, :OBS_DIM], torch.bfloat16)
+    mean, log_std = actor(x[:, :OBS_DIM], actor.cast(torch.bfloat16))
     assert mean.dtype == log_std.dtype == torch.float32
+    torch.testing.assert_close(mean, actor(x[:, :OBS_DIM])[0], rtol=0.05, atol=0.05)
+
+
+def test_bf16_q_head_sums_in_fp32():
+    # A large Q value: rounding it to bf16 would cost ~0.25; the fp32 sum keeps ~1e-3.
+    q = QEnsemble(OBS_DIM + ACT_DIM, (64, 64), _gen())
+    with torch.no_grad():
+        q.biases[-1].fill_(80.0)
+    x = torch.randn(256, OBS_DIM + ACT_DIM, generator=_gen(9))
+    layers = q.cast(torch.bfloat16)
+    assert layers[-1][0].dtype == torch.float32  # the output layer keeps its masters
+    with torch.no_grad():
+        h = x.to(torch.bfloat16).unsqueeze(0).expand(2, -1, -1)
+        for w, b in layers[:-1]:
+            h = torch.baddbmm(b, h, w).relu_()
+        exact = torch.baddbmm(q.biases[-1].double(), h.double(), q.weights[-1].double())
+        exact = exact.squeeze(-1)
+    err = (q(x, layers).double() - exact).abs().max().item()
+    assert err < 0.02
+    # Gradients reach the fp32 output-layer masters and the hidden layers.
+    q(x, q.cast(torch.bfloat16)).sum().backward()
+    assert all(p.grad is not None and p.grad.dtype == torch.float32 for p in q.parameters())
+    torch.testing.assert_close(q.biases[-1].grad, torch.full((2, 1, 1), 256.0))
+    expected_w_grad = h.float().sum(1).unsqueeze(-1)  # dq/dw = h, summed over the batch
+    torch.testing.assert_close(q.weights[-1].grad, expected_w_grad, rtol=1e-2, atol=1e-2)
 
 
 # -- acting -------------------------------------------------------------------------------
@@ -287,3 +312,19 @@ def test_cuda_update_runs(precision):
     agent = tiny_agent(device="cuda", precision=precision)
     feed(agent, 0, 40)
     assert agent.grad_steps > 0 and math.isfinite(agent.metrics()["critic_loss"])
+
+
+def test_bf16_relu_matches_torch_relu_exactly_forward_and_backward():
+    from student_worker.networks import _relu_
+
+    x = (torch.randn(64, 33, generator=_gen(10)) * 3).to(torch.bfloat16)
+    x[0, :3] = torch.tensor([0.0, -0.0, 1e-30])
+    g = torch.randn(64, 33, generator=_gen(11)).to(torch.bfloat16)
+    a = x.clone().requires_grad_()
+    b = x.clone().requires_grad_()
+    out_ours = _relu_(a * 1)  # in place on a non-leaf, as in the networks
+    out_ref = torch.relu(b * 1)
+    assert torch.equal(out_ours, out_ref)  # values; ReLU(-0.0) is +0.0 here, -0.0 in torch
+    out_ours.backward(g)
+    out_ref.backward(g)
+    assert torch.equal(a.grad.view(torch.int16), b.grad.view(torch.int16))  # bitwise
