@@ -7,7 +7,7 @@ environment steps (ours: ``update_schedule="interleaved"``, SB3: ``train_freq=10
 gradient_steps=1``). Each learner first collects ``--prefill`` uniform-random steps (SB3:
 ``learning_starts``), so that every timed step is in the training phase.
 
-Two numbers per learner, medians over rounds:
+Two timings per learner:
 
 * *training*: wall time of ``10 * --cycles`` environment steps with their
   ``--cycles`` gradient steps (acting, env stepping, storing, updating), reported as
@@ -16,11 +16,13 @@ Two numbers per learner, medians over rounds:
   ``model.train(gradient_steps=1)``), in ms per step.
 
 Measurements are interleaved: each round times every learner once, in an order rotated
-from round to round, and ratios are taken against SB3 in the same round, so that a busy
-neighbour on a shared machine slows both sides of a ratio. Targets (issue 4): fp32 at
-least 1.3x SB3's gradient steps/s (aim 1.5x), bf16 at least 2.5x (aim 4x).
+from round to round. The table reports each learner's best round (the least disturbed by
+neighbours on a shared machine, as ``timeit`` advises) and the ratios of those bests to
+SB3's; the median over rounds of the same-round ratios is printed below it as a check.
+Targets (issue 4): fp32 at least 1.3x SB3's gradient steps/s (aim 1.5x), bf16 at least
+2.5x (aim 4x).
 
-    python benchmarks/sac_speed.py [--rounds 5] [--cycles 40] [--prefill 2000]
+    python benchmarks/sac_speed.py [--rounds 9] [--cycles 20] [--prefill 2000]
         [--precisions fp32,bf16] [--no-sb3] [--no-heap-tuning]
 
 Needs the ``bench`` extra (``pip install stable-baselines3==2.9.2``) for the reference.
@@ -135,8 +137,8 @@ def env_step_rate(steps: int, seed: int) -> float:
 
 def main(argv: list[str] | None = None) -> int:
     parser = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
-    parser.add_argument("--rounds", type=int, default=5)
-    parser.add_argument("--cycles", type=int, default=40, help="gradient steps per timing")
+    parser.add_argument("--rounds", type=int, default=9)
+    parser.add_argument("--cycles", type=int, default=20, help="gradient steps per timing")
     parser.add_argument("--prefill", type=int, default=2000)
     parser.add_argument("--precisions", default="fp32,bf16")
     parser.add_argument("--seed", type=int, default=0)
@@ -168,9 +170,10 @@ def main(argv: list[str] | None = None) -> int:
         print(f"round {r + 1}/{args.rounds} done", file=sys.stderr, flush=True)
 
     env_rate = env_step_rate(3000, args.seed)
+    ref = next((x for x in learners if x.label == REFERENCE), None)
     print(
-        f"\nSAC on {ENV_ID}, paper settings (batch 1000, (400, 300), train every 10 steps), "
-        f"1 thread; {args.rounds} rounds x {args.cycles} gradient steps, medians; "
+        f"\nSAC on {ENV_ID}, paper settings (batch 1000, (400, 300), one gradient step per 10 "
+        f"env steps), 1 thread; best of {args.rounds} rounds x {args.cycles} gradient steps; "
         f"glibc heap retained: {heap}\n"
     )
     header = (
@@ -179,22 +182,34 @@ def main(argv: list[str] | None = None) -> int:
     )
     print(header)
     print("|" + "|".join("-" * (len(c)) for c in header.split("|")[1:-1]) + "|")
+    best_ratio: dict[str, float] = {}
     for x in learners:
-        train_s = statistics.median(x.training_s)
-        upd_ms = 1e3 * statistics.median(x.update_s) / args.cycles
-        t_ratio = f"{statistics.median(ratios[x.label]):.2f}" if ratios[x.label] else "-"
-        u_ratio = f"{statistics.median(update_ratios[x.label]):.2f}" if ratios[x.label] else "-"
+        train_s, update_s = min(x.training_s), min(x.update_s)
+        t_ratio = u_ratio = "-"
+        if ref is not None:
+            best_ratio[x.label] = min(ref.training_s) / train_s
+            t_ratio = f"{best_ratio[x.label]:.2f}"
+            u_ratio = f"{min(ref.update_s) / update_s:.2f}"
         print(
             f"| {x.label:<9} | {args.cycles / train_s:12.1f} | {10 * args.cycles / train_s:11.0f} "
-            f"| {upd_ms:9.2f} | {t_ratio:>16} | {u_ratio:>14} |"
+            f"| {1e3 * update_s / args.cycles:9.2f} | {t_ratio:>16} | {u_ratio:>14} |"
         )
     print(f"\n{ENV_ID} alone, random actions: {env_rate:.0f} env steps/s")
+    if ref is None:
+        return 0
+    print("median over rounds of the same-round ratios (training / update):")
+    for x in learners:
+        if x is not ref:
+            print(
+                f"  {x.label}: {statistics.median(ratios[x.label]):.2f}x / "
+                f"{statistics.median(update_ratios[x.label]):.2f}x"
+            )
     for x in learners:
         precision = x.label.split()[-1]
-        if x.label == REFERENCE or not ratios[x.label] or precision not in TARGETS:
+        if x is ref or precision not in TARGETS:
             continue
         need, aim = TARGETS[precision]
-        got = statistics.median(ratios[x.label])
+        got = best_ratio[x.label]
         verdict = "meets the aim" if got >= aim else "meets the target" if got >= need else "BELOW"
         print(f"{x.label}: {got:.2f}x SB3 (target {need}x, aim {aim}x): {verdict}")
     return 0
