@@ -7,10 +7,10 @@ twin-Q trick run as one batched matrix product per layer (``baddbmm``) instead o
 separate networks: half the operator launches, and one contiguous weight block per layer
 for the optimiser.
 
-Mixed precision: ``compute_dtype`` is the dtype of the matrix products. Inputs and
-weights are cast to it on the fly (the fp32 parameters stay the masters and receive fp32
-gradients through the casts). Two places keep more precision than a plain bf16 network
-(``torch.autocast``) would:
+Mixed precision: a forward pass takes its weights from :meth:`_Layers.cast`, whose dtype
+is the dtype of the matrix products; inputs are cast to it on the fly, and the fp32
+parameters stay the masters and receive fp32 gradients through the casts. Two places
+keep more precision than a plain bf16 network (``torch.autocast``) would:
 
 * the Q output: a Q value of 100 rounded to bfloat16 (8 significant bits) is off by up
   to 0.25, more than one step's reward, and that noise would enter every TD error. The

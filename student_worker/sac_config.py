@@ -85,12 +85,13 @@ class SACConfig:
     safety, as in Spinning Up)."""
 
     precision: Precision = "fp32"
-    """Precision of the hidden-layer matrix products in the gradient steps.
+    """Precision of the matrix products in the gradient steps.
 
     ``"bf16"`` runs them in bfloat16 (AMX units on recent Intel CPUs, tensor cores on
-    GPUs) while weights, optimiser state, output layers, losses and targets stay fp32.
-    Acting always runs in fp32. See ``benchmarks/sac_speed.py`` and
-    ``benchmarks/walker_learning.py`` for the speed and the learning comparison.
+    GPUs) while the master weights, the optimiser state, the Q output layer's sum and
+    bias, the losses, the targets and the log-probabilities stay fp32 (see
+    :mod:`student_worker.networks`). Acting always runs in fp32. ``benchmarks/sac_speed.py``
+    measures the speed, ``benchmarks/walker_learning.py`` compares the learning curves.
     """
 
     device: str = "cpu"
