@@ -9,8 +9,11 @@ Memory: ``capacity * (2 * obs_dim + act_dim + 2) * 4`` bytes. At the paper's 2M
 transitions with the walker's obs dim 24 and act dim 4 that is 2M * 54 * 4 B = 432 MB
 (pages are only touched as the buffer fills). Saved with ``numpy.savez_compressed``, only
 the filled rows are written; storing ``s'`` next to the following row's ``s`` costs
-little on disk because DEFLATE finds the repeat 216 bytes back (see
-:meth:`ReplayBuffer.save` for measured sizes).
+little on disk because DEFLATE finds the repeat 216 bytes back. Measured on 100k
+transitions of the easy Stump Track (uniform random actions): 10.1 MB compressed, 101 B
+per transition (47% of 216 B), i.e. about 200 MB for a full 2M buffer, written in about
+30 s on one core; ``compress=False`` writes the 432 MB in about 2 s. Loading holds the
+file's rows and the buffer at once (twice the buffer's size, briefly).
 
 ``terminated`` is stored, not ``truncated``: a time-limit cut is not a terminal state, so
 its target still bootstraps from ``Q(s', .)``.
