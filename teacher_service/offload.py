@@ -13,6 +13,9 @@ from __future__ import annotations
 
 import logging
 import multiprocessing as mp
+import os
+import threading
+import time
 from concurrent.futures import ProcessPoolExecutor
 from concurrent.futures.process import BrokenProcessPool
 from typing import Any
@@ -36,11 +39,41 @@ def will_refit(teacher: Teacher) -> bool:
     return (len(history) + 1) % fit_rate == 0
 
 
-def _init_worker() -> None:
+_PARENT_POLL_S = 1.0
+_watchdog_started = False
+
+
+def _init_worker(server_pid: int) -> None:
     from teacher_service.threads import limit_threads
 
     # The same single BLAS thread as the server: identical floating-point results.
     limit_threads(1, include_torch=False)
+    _watch_parent(server_pid)
+
+
+def _warm_up() -> None:
+    """A no-op task: finishing it proves the worker has imported everything."""
+
+
+def _watch_parent(server_pid: int) -> None:
+    """Exit when the server dies, even by ``kill -9`` (no shutdown reaches the pool then).
+
+    Without this, a killed server leaves its refit workers running forever, re-parented
+    to init. Polling the parent id is portable and immune to which thread spawned us; the
+    server's pid comes from the server itself, because a worker still importing when the
+    server dies would otherwise take its new parent (init) for the server.
+    """
+    global _watchdog_started
+    if _watchdog_started:
+        return
+    _watchdog_started = True
+
+    def watch() -> None:
+        while os.getppid() == server_pid:
+            time.sleep(_PARENT_POLL_S)
+        os._exit(0)
+
+    threading.Thread(target=watch, name="parent-watchdog", daemon=True).start()
 
 
 def _update(build: dict[str, Any], state: bytes, task: np.ndarray, reward: float) -> bytes:
@@ -57,11 +90,14 @@ class RefitPool:
         if workers < 1:
             raise ValueError(f"a refit pool needs at least one worker, got {workers}")
         self._pool = ProcessPoolExecutor(
-            max_workers=workers, mp_context=mp.get_context("spawn"), initializer=_init_worker
+            max_workers=workers,
+            mp_context=mp.get_context("spawn"),
+            initializer=_init_worker,
+            initargs=(os.getpid(),),
         )
         # Start the workers now (their imports take a second or two, in parallel with the
         # registry's reload), not at the first refit.
-        self._warmups = [self._pool.submit(_init_worker) for _ in range(workers)]
+        self._warmups = [self._pool.submit(_warm_up) for _ in range(workers)]
 
     def ready(self) -> bool:
         """True once every worker has started (until then, refits run in-process)."""

@@ -50,6 +50,18 @@ class Serve:
             pytest.fail(f"server did not start: {line!r}")
         self.address = line.split()[2]
 
+    def children(self) -> list[int]:
+        """Pids of the server's direct children (its refit workers)."""
+        pids = []
+        for stat in Path("/proc").glob("[0-9]*/stat"):
+            try:
+                fields = stat.read_text().rsplit(")", 1)[1].split()
+            except OSError:
+                continue
+            if int(fields[1]) == self.process.pid:
+                pids.append(int(stat.parent.name))
+        return pids
+
     def kill9(self) -> None:
         self.process.send_signal(signal.SIGKILL)
         self.process.wait(10)
@@ -116,8 +128,19 @@ def test_kill_9_mid_stream_then_restart_continues_exactly(tmp_path: Path) -> Non
     deadline = time.monotonic() + 60
     while min(progress.values()) < 50 and time.monotonic() < deadline and not errors:
         time.sleep(0.01)
+    workers = server.children()
+    assert workers, "classroom serve starts a refit worker by default"
     server.kill9()  # mid-stream: both students have a report in flight or about to be
     server = Serve(db, address)
+    # The killed server's refit workers notice and exit instead of lingering forever.
+    deadline = time.monotonic() + 20
+    while any(Path(f"/proc/{pid}").exists() for pid in workers) and time.monotonic() < deadline:
+        time.sleep(0.2)
+    alive = [pid for pid in workers if Path(f"/proc/{pid}/stat").exists()]
+    zombies = [
+        p for p in alive if Path(f"/proc/{p}/stat").read_text().split(")")[1].split()[0] == "Z"
+    ]
+    assert alive == zombies, f"refit workers outlived the killed server: {alive}"
     for thread in threads:
         thread.join(120)
     assert not errors, errors
