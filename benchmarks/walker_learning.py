@@ -1,11 +1,12 @@
 """Does bf16 SAC learn like fp32 SAC? Both on an easy Stump Track, same seeds, one curve each.
 
 Trains the paper's SAC (all defaults, i.e. ``episode_end`` updates, 10k random steps,
-batches of 1000) on ``StumpTracks-v0`` with the default walker and the easy task
-(stump height 0, spacing 6), once per (precision, seed), for ``--steps`` environment steps.
-Every ``--eval-every`` steps the deterministic policy ``tanh(mean)`` plays ``--eval-episodes``
-test episodes on the same track (fixed reset seeds). If ``StumpTracks-v0`` cannot be
-imported it falls back to Gymnasium's ``BipedalWalker-v3`` and says so.
+batches of 1000, unless ``--set FIELD=VALUE`` overrides a ``SACConfig`` field) on
+``StumpTracks-v0`` with the default walker and the easy task (stump height 0, spacing 6),
+once per (precision, seed), for ``--steps`` environment steps. Every ``--eval-every``
+steps the deterministic policy ``tanh(mean)`` plays ``--eval-episodes`` test episodes on
+the same track (fixed reset seeds). If ``StumpTracks-v0`` cannot be imported it falls back
+to Gymnasium's ``BipedalWalker-v3`` and says so.
 
 Writes ``walker_learning.png`` (test return against env steps, mean over seeds with a
 min-max band per precision, and every training episode's return as faint dots) and
@@ -16,7 +17,7 @@ evaluation, so an interrupted study can still be plotted with ``--plot-only``. R
 
     python benchmarks/walker_learning.py [--steps 50000] [--seeds 0,1] [--jobs 2]
         [--precisions fp32,bf16] [--eval-every 5000] [--eval-episodes 3]
-        [--out runs/walker_learning] [--plot-only]
+        [--set train_freq=1 ...] [--out runs/walker_learning] [--plot-only]
 """
 
 from __future__ import annotations
@@ -61,7 +62,8 @@ def run(job: dict[str, Any]) -> dict[str, Any]:
     partial = Path(job["out"]) / f"run_{precision}_seed{seed}.json"
     env, task, env_name = make_env()
     eval_env, _, _ = make_env()
-    config = SACConfig(precision=precision)
+    settings = {**SACConfig().to_dict(), **job["overrides"], "precision": precision}
+    config = SACConfig.from_dict(settings)
     agent = agent_for_env(env, config=config, seed=seed)
     episodes: list[tuple[int, float]] = []  # (env step at the episode's end, return)
     evals: list[tuple[int, float]] = []
@@ -70,9 +72,15 @@ def run(job: dict[str, Any]) -> dict[str, Any]:
     result: dict[str, Any] = {}
     while done < steps:
         chunk = min(job["eval_every"], steps - done)
-        for result in train(env, agent, chunk, seed=seed if done == 0 else None, options=task):
-            done_at = agent.env_steps
-            episodes.append((done_at, result.episode_return))
+        train(
+            env,
+            agent,
+            chunk,
+            seed=seed if done == 0 else None,
+            options=task,
+            # Called as each episode ends, so the step count is the episode's own.
+            on_episode=lambda r: episodes.append((agent.env_steps, r.episode_return)),
+        )
         done += chunk
         returns = evaluate(eval_env, agent, job["eval_episodes"], seed=EVAL_SEED, options=task)
         evals.append((done, float(np.mean(returns))))
@@ -136,6 +144,13 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--jobs", type=int, default=2)
     parser.add_argument("--out", type=Path, default=Path("runs/walker_learning"))
     parser.add_argument(
+        "--set",
+        action="append",
+        default=[],
+        metavar="FIELD=VALUE",
+        help="override a SACConfig field (JSON value), e.g. --set train_freq=1",
+    )
+    parser.add_argument(
         "--plot-only", action="store_true", help="re-plot the run_*.json files found in --out"
     )
     args = parser.parse_args(argv)
@@ -150,6 +165,7 @@ def main(argv: list[str] | None = None) -> int:
 
     from teacher_service.threads import limit_threads
 
+    overrides = dict(_parse_override(item) for item in args.set)
     limit_threads(1)  # exported to the worker processes too
     jobs = [
         {
@@ -159,6 +175,7 @@ def main(argv: list[str] | None = None) -> int:
             "eval_every": args.eval_every,
             "eval_episodes": args.eval_episodes,
             "out": str(args.out),
+            "overrides": overrides,
         }
         for s in args.seeds.split(",")
         for p in args.precisions.split(",")
@@ -167,6 +184,16 @@ def main(argv: list[str] | None = None) -> int:
         results = pool.map(run, jobs, chunksize=1)
     report(results, args.out)
     return 0
+
+
+def _parse_override(item: str) -> tuple[str, Any]:
+    name, sep, raw = item.partition("=")
+    if not sep:
+        raise SystemExit(f"--set expects FIELD=VALUE, got {item!r}")
+    try:
+        return name, json.loads(raw)
+    except json.JSONDecodeError:
+        return name, raw  # a bare string such as interleaved
 
 
 def report(results: list[dict[str, Any]], out: Path) -> None:
