@@ -23,14 +23,13 @@ import json
 import multiprocessing
 import sys
 import time
-import warnings
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
 
 import numpy as np
-from scipy import stats
 
+from orchestration.statistics import welch_mark
 from student_worker.toy import ToyStudent, ToyStudentConfig
 from teacher_service.teachers import ALPGMMTeacher, make_teacher
 from teacher_service.threads import limit_threads
@@ -110,20 +109,6 @@ def run_seed(args: tuple[int, np.random.SeedSequence, Protocol]) -> dict[str, tu
         scores[name] = (at_half, baseline_student.score())
     print(f"  seed {index} done", file=sys.stderr, flush=True)
     return scores
-
-
-def welch_mark(values: np.ndarray, reference: np.ndarray) -> str:
-    """``*`` significantly better than the reference, ``-`` worse (Welch, p < 0.05)."""
-    if values.size < 2 or np.array_equal(values, reference):
-        return ""
-    with warnings.catch_warnings():
-        # Nearly constant samples (e.g. an Oracle that always ends at the same cell) make
-        # scipy warn about precision; the p-value is still what we report.
-        warnings.simplefilter("ignore", RuntimeWarning)
-        result = stats.ttest_ind(values, reference, equal_var=False)
-    if not np.isfinite(result.pvalue) or result.pvalue >= 0.05:
-        return ""
-    return "*" if values.mean() > reference.mean() else "-"
 
 
 def format_table(results: list[dict[str, tuple[float, float]]], episodes: int) -> str:
