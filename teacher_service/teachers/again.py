@@ -87,6 +87,9 @@ class AGAINTeacher(Teacher):
         self._composite_key: tuple[int, int] | None = None
         self._composite: ALPMixture | None = None
 
+    def use_fitter(self, fitter: Any) -> None:
+        self.alp_gmm.use_fitter(fitter)
+
     def composite(self) -> ALPMixture | None:
         """Union of the current IN GMM and the live ALP-GMM's GMM (None if both empty)."""
         key = (self.curriculum.index, self.alp_gmm.fit_count)

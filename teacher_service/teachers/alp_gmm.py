@@ -13,17 +13,15 @@ be distilled into a prior for IN/AGAIN (:mod:`prior`).
 
 from __future__ import annotations
 
-import warnings
 from collections.abc import Sequence
 from typing import Any
 
 import numpy as np
-from sklearn.exceptions import ConvergenceWarning
-from sklearn.mixture import GaussianMixture
 
 from teacher_service.teachers.alp import ALPHistory
 from teacher_service.teachers.base import CurriculumState, Teacher, gaussian_views
 from teacher_service.teachers.gaussians import ALPMixture
+from teacher_service.teachers.gmm_fit import Fitter, GMMFitJob, fit_in_process
 from teacher_service.teachers.prior import Prior, PriorGMM
 
 __all__ = ["ALPGMMTeacher"]
@@ -87,6 +85,8 @@ class ALPGMMTeacher(Teacher):
         self.history = ALPHistory(self.space.dim)
         self.fits: list[tuple[int, ALPMixture]] = []
         """Every fit so far: (episode count at the fit, mixture)."""
+        self.fitter: Fitter = fit_in_process
+        """Where refits run (not part of the state: the result is the same anywhere)."""
 
     @property
     def mixture(self) -> ALPMixture | None:
@@ -113,27 +113,17 @@ class ALPGMMTeacher(Teacher):
         window = np.column_stack(
             [self.history.tasks[-self.fit_rate :], self.history.alps[-self.fit_rate :]]
         )
-        fit_seed = int(self._rng.integers(2**31 - 1))
-        best: GaussianMixture | None = None
-        best_aic = np.inf
-        with warnings.catch_warnings():
-            # A few EM iterations short of convergence are harmless; the AIC still ranks.
-            warnings.simplefilter("ignore", ConvergenceWarning)
-            for k in range(self.min_components, self.max_components + 1):
-                gmm = GaussianMixture(
-                    n_components=k,
-                    covariance_type="full",
-                    n_init=1,
-                    max_iter=self.em_max_iter,
-                    random_state=fit_seed,
-                )
-                gmm.fit(window)
-                aic = gmm.aic(window)
-                if aic < best_aic:
-                    best, best_aic = gmm, aic
-        assert best is not None
-        mixture = ALPMixture(best.weights_, best.means_, best.covariances_)
-        self.fits.append((len(self.history), mixture))
+        job = GMMFitJob(
+            window=window,
+            seed=int(self._rng.integers(2**31 - 1)),
+            min_components=self.min_components,
+            max_components=self.max_components,
+            max_iter=self.em_max_iter,
+        )
+        self.fits.append((len(self.history), self.fitter(job)))
+
+    def use_fitter(self, fitter: Fitter) -> None:
+        self.fitter = fitter
 
     def curriculum_state(self) -> CurriculumState:
         mixture = self.mixture

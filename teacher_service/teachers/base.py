@@ -158,6 +158,11 @@ class Teacher(ABC):
         """The teacher's named hyperparameters (plain values), as stored in its state."""
         return {}
 
+    def use_fitter(self, fitter: Any) -> None:
+        """Run this teacher's ALP-GMM refits with ``fitter`` (:mod:`gmm_fit`); teachers
+        that fit no GMM ignore it."""
+        return None
+
     # -- helpers -------------------------------------------------------------------
 
     def _check_state_header(self, state: dict[str, Any]) -> None:
