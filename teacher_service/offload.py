@@ -1,12 +1,12 @@
-"""Run the updates that refit an ALP-GMM in worker processes, off the server's GIL.
+"""Run ALP-GMM refits in worker processes, off the server's GIL.
 
-An ALP-GMM refit (nine scikit-learn fits, ~100-150 ms) is mostly Python code that holds
-the GIL, so inside the server it stalls every other student's requests, not just its own.
-When the next update of a student will refit, the registry hands the teacher's encoded
-state, the task and the return to a worker process, which rebuilds the teacher, applies
-the update and sends the new state back; the server then loads it (a few ms). Teachers
-are deterministic, so the result is bit-for-bit what the in-process update would give;
-the student's lock is held meanwhile, so its own requests still wait their turn.
+A refit (nine GMM fits) is mostly Python code that holds the GIL, so inside the server
+it would stall every other student's requests, not just its own. The registry installs
+:meth:`RefitPool.fit` as every teacher's fitter (:mod:`teacher_service.teachers.gmm_fit`):
+the teacher hands its :class:`GMMFitJob` (the 250-row window and a seed, a few KB) to a
+worker process and waits for the fitted mixture. Fits are deterministic and the workers
+use the same single BLAS thread, so the result is bit-for-bit the in-process one; the
+student's lock is held meanwhile, so its own requests still wait their turn.
 """
 
 from __future__ import annotations
@@ -18,11 +18,10 @@ import threading
 import time
 from concurrent.futures import ProcessPoolExecutor
 from concurrent.futures.process import BrokenProcessPool
-from typing import Any
 
-import numpy as np
-
-from teacher_service.teachers import Teacher, decode_state, encode_state, make_teacher
+from teacher_service.teachers import Teacher
+from teacher_service.teachers.gaussians import ALPMixture
+from teacher_service.teachers.gmm_fit import GMMFitJob
 
 __all__ = ["RefitPool", "will_refit"]
 
@@ -76,13 +75,6 @@ def _watch_parent(server_pid: int) -> None:
     threading.Thread(target=watch, name="parent-watchdog", daemon=True).start()
 
 
-def _update(build: dict[str, Any], state: bytes, task: np.ndarray, reward: float) -> bytes:
-    teacher = make_teacher(**build)
-    teacher.load_state_dict(decode_state(state))
-    teacher.update(task, reward)
-    return encode_state(teacher.state_dict())
-
-
 class RefitPool:
     """``workers`` processes that apply refitting updates."""
 
@@ -103,22 +95,16 @@ class RefitPool:
         """True once every worker has started (until then, refits run in-process)."""
         return all(f.done() for f in self._warmups)
 
-    def update(
-        self, teacher: Teacher, build: dict[str, Any], task: np.ndarray, reward: float
-    ) -> None:
-        """``teacher.update(task, reward)``, computed in a worker; ValueError leaves it as is."""
+    def fit(self, job: GMMFitJob) -> ALPMixture:
+        """``job.run()``, computed in a worker (in this process while workers start)."""
         if not self.ready():  # workers still importing: do not make this student wait
-            teacher.update(task, reward)
-            return
-        state = encode_state(teacher.state_dict())
+            return job.run()
         try:
-            new_state = self._pool.submit(_update, build, state, task, reward).result()
+            return self._pool.submit(job.run).result()
         except (BrokenProcessPool, RuntimeError):
             # A worker died (or the pool is shutting down): refit here rather than fail.
             log.warning("refit worker unavailable; refitting in the server process")
-            teacher.update(task, reward)
-            return
-        teacher.load_state_dict(decode_state(new_state))
+            return job.run()
 
     def close(self) -> None:
         self._pool.shutdown(wait=True, cancel_futures=True)

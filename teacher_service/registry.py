@@ -19,7 +19,8 @@ import math
 import re
 import threading
 from collections import OrderedDict, deque
-from collections.abc import Sequence
+from collections.abc import Iterator, Sequence
+from contextlib import contextmanager
 from dataclasses import dataclass, replace
 from typing import Any
 
@@ -54,7 +55,7 @@ from teacher_service.teachers import (
 )
 from teacher_service.teachers.task_space import RewardRange, TaskSpace
 
-__all__ = ["Limits", "Registry"]
+__all__ = ["Busy", "Limits", "Registry"]
 
 _ID = re.compile(r"^[A-Za-z0-9._-]{1,128}$")
 _TASK_ID = re.compile(r"^t(\d{1,18})\.(\d{1,18})$")
@@ -136,14 +137,9 @@ class _Student:
             self.key, self.seq, n, task
         )
 
-    def apply_report(
-        self, n: int, reward: float, next_n: int | None, pool: RefitPool | None = None
-    ) -> tuple[bool, Op]:
+    def apply_report(self, n: int, reward: float, next_n: int | None) -> tuple[bool, Op]:
         task = self.outstanding[n]
-        if pool is not None and will_refit(self.teacher):
-            pool.update(self.teacher, self.build_args(), task, reward)
-        else:
-            self.teacher.update(task, reward)  # raises ValueError, changing nothing
+        self.teacher.update(task, reward)  # raises ValueError, changing nothing
         del self.outstanding[n]
         self.seq += 1
         self.recent.append((task, reward))
@@ -153,18 +149,6 @@ class _Student:
             self.marker = marker
             self.version += 1
         return changed, Store.op_report(self.key, self.seq, n, task, reward, next_n)
-
-    def build_args(self) -> dict[str, Any]:
-        """``make_teacher`` arguments that rebuild this student's teacher."""
-        return {
-            "name": self.spec.algorithm,
-            "low": self.classroom.low,
-            "high": self.classroom.high,
-            "seed": self.spec.seed,
-            "reward_range": self.classroom.reward_range,
-            "prior": self.prior,
-            **self.spec.hyperparameters,
-        }
 
     def snapshot_op(self) -> Op:
         ns = np.array(sorted(self.outstanding), dtype=np.int64)
@@ -260,7 +244,7 @@ class Registry:
     def _restore(self, row: StudentRow) -> _Student:
         classroom = self._classrooms[row.classroom_id]
         spec = TeacherSpec(row.spec["algorithm"], row.spec["seed"], row.spec["hyperparameters"])
-        teacher = _build_teacher(classroom, spec, row.prior)
+        teacher = self._new_teacher(classroom, spec, row.prior)
         student = _Student(
             row.key,
             classroom,
@@ -417,7 +401,7 @@ class Registry:
                 f"teacher {spec.algorithm!r} needs a prior: take it from another student of "
                 "the classroom (from_student) or upload one"
             )
-        teacher = _build_teacher(classroom, spec, prior)
+        teacher = self._new_teacher(classroom, spec, prior)
         with self._lock:
             if classroom_id not in self._students:
                 raise NotFoundError(f"classroom {classroom_id!r} was deleted")
@@ -466,15 +450,25 @@ class Registry:
     # -- tasks and episodes ------------------------------------------------------------
 
     def sample_task(self, classroom_id: str, student_id: str) -> IssuedTask:
+        task, ticket = self.sample_task_nowait(classroom_id, student_id)
+        self._wait(ticket)
+        return task
+
+    def sample_task_nowait(
+        self, classroom_id: str, student_id: str, blocking: bool = True
+    ) -> tuple[IssuedTask, Ticket]:
+        """Issue a task; acknowledge it only once the returned ticket is committed.
+
+        With ``blocking=False``, raise :class:`Busy` rather than wait for the student.
+        """
         self._check_usable()
         student = self._student(classroom_id, student_id)
-        with student.lock:
+        with _locked(student, blocking):
             self._check_alive(student)
             self._check_room(student)
             task, op = student.issue()
             ticket = self._submit(student, [op])
-        self._wait(ticket)
-        return task
+        return task, ticket
 
     def report_episode(
         self,
@@ -486,6 +480,28 @@ class Registry:
         next_task: bool = False,
     ) -> ReportAck:
         """Apply one episode (once per task id) and optionally issue the next task."""
+        ack, ticket = self.report_episode_nowait(
+            classroom_id, student_id, task_id, reward, task, next_task
+        )
+        self._wait(ticket)
+        return ack
+
+    def report_episode_nowait(
+        self,
+        classroom_id: str,
+        student_id: str,
+        task_id: str,
+        reward: float,
+        task: Sequence[float] | None = None,
+        next_task: bool = False,
+        blocking: bool = True,
+    ) -> tuple[ReportAck, Ticket]:
+        """:meth:`report_episode` without waiting for the commit: acknowledge ``ack`` only
+        once the returned ticket is committed (:meth:`check_committed`).
+
+        With ``blocking=False``, raise :class:`Busy` (having changed nothing) rather than
+        wait for the student's lock or run a slow step: a refit, or a snapshot.
+        """
         self._check_usable()
         student = self._student(classroom_id, student_id)
         n = self._task_number(student, task_id)
@@ -493,7 +509,7 @@ class Registry:
             raise ValueError(f"reward must be a number, got {type(reward).__name__}")
         if not math.isfinite(reward):
             raise ValueError(f"reward must be finite, got {reward} (for task {task_id})")
-        with student.lock:
+        with _locked(student, blocking):
             self._check_alive(student)
             if n not in student.outstanding:
                 if n >= student.next_n:
@@ -515,8 +531,10 @@ class Registry:
                     _check_same_task(student, task_id, student.outstanding[n], task)
                 if next_task:
                     self._check_room(student, reporting=True)
+                if not blocking and self._slow_report(student):
+                    raise Busy(f"the next report of {student_id!r} refits or snapshots")
                 answer = student.next_n if next_task else None
-                changed, op = student.apply_report(n, float(reward), answer, self.refit_pool)
+                changed, op = student.apply_report(n, float(reward), answer)
                 ops = [op]
                 nxt = None
                 if answer is not None:
@@ -530,8 +548,7 @@ class Registry:
                 ack = ReportAck(False, student.teacher.episodes, changed, nxt)
                 if changed:
                     student.changed.notify_all()
-        self._wait(ticket)
-        return ack
+        return ack, ticket
 
     def open_student(self, classroom_id: str, student_id: str) -> None:
         """Check that a student exists (the start of an episode stream)."""
@@ -658,6 +675,27 @@ class Registry:
     def _submit(self, student: _Student, ops: list[Op]) -> Ticket:
         return self.store.submit(ops)
 
+    def _new_teacher(
+        self, classroom: ClassroomSpec, spec: TeacherSpec, prior: dict[str, Any] | None
+    ) -> Teacher:
+        teacher = _build_teacher(classroom, spec, prior)
+        if self.refit_pool is not None:
+            teacher.use_fitter(self.refit_pool.fit)
+        return teacher
+
+    def _slow_report(self, student: _Student) -> bool:
+        """Whether the next report of ``student`` refits its GMM or writes a snapshot."""
+        due = student.since_snapshot + 2 >= self.limits.snapshot_every
+        return due or will_refit(student.teacher)
+
+    def check_committed(self, ticket: Ticket) -> None:
+        """After a ticket finished (callback): raise as :meth:`_wait` would if it failed."""
+        try:
+            ticket.raise_error()
+        except StoreError as error:
+            self._failed = str(error)
+            raise
+
     def _wait(self, ticket: Ticket) -> None:
         try:
             ticket.wait(self.limits.commit_timeout_s)
@@ -665,6 +703,20 @@ class Registry:
             # Memory is now ahead of the file: stop acknowledging anything.
             self._failed = str(error)
             raise
+
+
+class Busy(Exception):
+    """A non-blocking call would have to wait (or run a slow step); nothing was changed."""
+
+
+@contextmanager
+def _locked(student: _Student, blocking: bool) -> Iterator[None]:
+    if not student.lock.acquire(blocking):
+        raise Busy(f"student {student.student_id!r} is busy")
+    try:
+        yield
+    finally:
+        student.lock.release()
 
 
 def task_id_of(student: _Student, n: int) -> str:

@@ -33,7 +33,7 @@ import json
 import sqlite3
 import threading
 import time
-from collections.abc import Iterator, Sequence
+from collections.abc import Callable, Iterator, Sequence
 from dataclasses import dataclass
 from typing import Any
 
@@ -113,10 +113,12 @@ class EventRow:
 class Ticket:
     """A queued write; :meth:`wait` returns once it is committed, or raises.
 
-    Only the thread that submitted a ticket waits on it.
+    Only the thread that submitted a ticket waits on it; callers that cannot block (the
+    asyncio server) register :meth:`add_done_callback` instead and rely on the store's
+    committer thread (:meth:`Store.start_committer`).
     """
 
-    __slots__ = ("_event", "_promoted", "_store", "done", "error", "ops", "waiting")
+    __slots__ = ("_callbacks", "_event", "_promoted", "_store", "done", "error", "ops", "waiting")
 
     def __init__(self, store: Store, ops: list[Op]) -> None:
         self._store = store
@@ -126,6 +128,7 @@ class Ticket:
         self.waiting = False
         self._promoted = False
         self._event = threading.Event()
+        self._callbacks: list[Callable[[], None]] = []
 
     def wait(self, timeout: float | None = None) -> None:
         deadline = None if timeout is None else time.monotonic() + timeout
@@ -148,13 +151,32 @@ class Ticket:
             remaining = None if deadline is None else max(0.0, deadline - time.monotonic())
             if not self._event.wait(remaining):
                 raise StoreError(f"the store did not commit within {timeout} s")
+        self.raise_error()
+
+    def raise_error(self) -> None:
+        """Raise :class:`StoreError` if this (finished) write failed."""
         if self.error is not None:
             raise StoreError(f"the store could not commit: {self.error}") from self.error
 
+    def add_done_callback(self, callback: Callable[[], None]) -> None:
+        """Call ``callback()`` once the write is finished (now, if it already is).
+
+        It runs in the committing thread: keep it short (e.g. ``call_soon_threadsafe``).
+        """
+        with self._store._lock:
+            if not self.done:
+                self._callbacks.append(callback)
+                return
+        callback()
+
     def _finish(self, error: BaseException | None = None) -> None:
-        self.error = error
-        self.done = True
+        with self._store._lock:
+            self.error = error
+            self.done = True
+            callbacks, self._callbacks = self._callbacks, []
         self._event.set()
+        for callback in callbacks:
+            callback()
 
 
 class Store:
@@ -180,9 +202,35 @@ class Store:
         # batch. Uncontended, a write costs no thread hand-off; under load, one
         # transaction carries many writes.
         self._lock = threading.Lock()
+        self._work = threading.Condition(self._lock)
         self._pending: list[Ticket] = []
         self._committing = False
         self._closed = False
+        self._committer: threading.Thread | None = None
+
+    def start_committer(self) -> None:
+        """Also commit from a background thread, whenever writes wait and nobody commits.
+
+        Needed by callers that submit and do not :meth:`Ticket.wait` (the asyncio server
+        awaits a done-callback instead); threads that do wait still lead as before.
+        """
+        with self._lock:
+            if self._committer is not None or self._closed:
+                return
+            self._committer = threading.Thread(
+                target=self._commit_forever, name="store-committer", daemon=True
+            )
+        self._committer.start()
+
+    def _commit_forever(self) -> None:
+        while True:
+            with self._lock:
+                while (not self._pending or self._committing) and not self._closed:
+                    self._work.wait()
+                if self._closed:
+                    return  # close() commits whatever is left
+                self._committing = True
+            self._lead()
 
     def _check_schema(self) -> None:
         row = self._conn.execute("SELECT value FROM meta WHERE key='schema_version'").fetchone()
@@ -206,10 +254,12 @@ class Store:
         """
         ticket = Ticket(self, ops)
         with self._lock:
-            if self._closed:
-                ticket._finish(StoreError("the store is closed"))
-            else:
+            closed = self._closed
+            if not closed:
                 self._pending.append(ticket)
+                self._work.notify()
+        if closed:
+            ticket._finish(StoreError("the store is closed"))
         return ticket
 
     def write(self, ops: list[Op], timeout: float | None = None) -> None:
@@ -231,6 +281,7 @@ class Store:
                     successor._event.set()
                 else:
                     self._committing = False
+                    self._work.notify()  # the committer, if writes arrived meanwhile
 
     def _commit(self, batch: list[Ticket]) -> None:
         """One transaction for the whole batch; if it fails, one per write to isolate it."""
@@ -269,6 +320,10 @@ class Store:
             if self._closed:
                 return
             self._closed = True
+            self._work.notify_all()
+            committer = self._committer
+        if committer is not None:
+            committer.join()
         while True:
             with self._lock:
                 if not self._committing:
