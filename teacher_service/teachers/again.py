@@ -51,6 +51,7 @@ class AGAINTeacher(Teacher):
         min_components: int = 2,
         max_components: int = 10,
         em_max_iter: int = 100,
+        gmm_backend: str = "numpy",
     ) -> None:
         """
         Args:
@@ -58,8 +59,8 @@ class AGAINTeacher(Teacher):
             prior: the first run's ``export_prior()`` (required).
             rho_low: probability of a uniformly random task (2%).
             delta_lp, update_rate, reward_window: the IN part (see :mod:`niches`).
-            fit_rate, min_components, max_components, em_max_iter: the live ALP-GMM
-                (see :class:`ALPGMMTeacher`); it runs with rho = 0 and no bootstrap.
+            fit_rate, min_components, max_components, em_max_iter, gmm_backend: the live
+                ALP-GMM (see :class:`ALPGMMTeacher`); it runs with rho = 0 and no bootstrap.
         """
         super().__init__(low, high, seed, reward_range)
         if not 0.0 <= float(rho_low) <= 1.0:
@@ -82,6 +83,7 @@ class AGAINTeacher(Teacher):
             max_components=max_components,
             random_bootstrap=False,
             em_max_iter=em_max_iter,
+            gmm_backend=gmm_backend,
         )
         self._pending: OrderedDict[bytes, bool] = OrderedDict()
         self._composite_key: tuple[int, int] | None = None

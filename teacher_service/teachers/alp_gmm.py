@@ -21,7 +21,7 @@ import numpy as np
 from teacher_service.teachers.alp import ALPHistory
 from teacher_service.teachers.base import CurriculumState, Teacher, gaussian_views
 from teacher_service.teachers.gaussians import ALPMixture
-from teacher_service.teachers.gmm_fit import Fitter, GMMFitJob, fit_in_process
+from teacher_service.teachers.gmm_fit import Fitter, GMMFitJob, check_backend, fit_in_process
 from teacher_service.teachers.prior import Prior, PriorGMM
 
 __all__ = ["ALPGMMTeacher"]
@@ -47,6 +47,7 @@ class ALPGMMTeacher(Teacher):
         max_components: int = 10,
         random_bootstrap: bool = True,
         em_max_iter: int = 100,
+        gmm_backend: str = "numpy",
     ) -> None:
         """
         Args:
@@ -60,6 +61,9 @@ class ALPGMMTeacher(Teacher):
             random_bootstrap: sample uniformly until the first fit (the first
                 ``fit_rate`` episodes). AGAIN's second-run ALP-GMM has none.
             em_max_iter: EM iterations per fit (scikit-learn's default; one EM init).
+            gmm_backend: how refits run: ``"numpy"`` (batched over every k, several
+                times faster) or ``"sklearn"`` (the reference implementation's library);
+                the same algorithm either way (see :mod:`gmm_fit`).
         """
         super().__init__(low, high, seed, reward_range)
         if not 0.0 <= float(rho) <= 1.0:
@@ -82,6 +86,7 @@ class ALPGMMTeacher(Teacher):
         self.max_components = int(max_components)
         self.random_bootstrap = bool(random_bootstrap)
         self.em_max_iter = int(em_max_iter)
+        self.gmm_backend = check_backend(gmm_backend)
         self.history = ALPHistory(self.space.dim)
         self.fits: list[tuple[int, ALPMixture]] = []
         """Every fit so far: (episode count at the fit, mixture)."""
@@ -119,6 +124,7 @@ class ALPGMMTeacher(Teacher):
             min_components=self.min_components,
             max_components=self.max_components,
             max_iter=self.em_max_iter,
+            backend=self.gmm_backend,
         )
         self.fits.append((len(self.history), self.fitter(job)))
 
@@ -161,6 +167,7 @@ class ALPGMMTeacher(Teacher):
             "max_components": self.max_components,
             "random_bootstrap": self.random_bootstrap,
             "em_max_iter": self.em_max_iter,
+            "gmm_backend": self.gmm_backend,
         }
 
     def _state(self) -> dict[str, Any]:
