@@ -3,7 +3,7 @@
 from __future__ import annotations
 
 import hmac
-from collections.abc import Callable
+from collections.abc import Awaitable, Callable
 from pathlib import Path
 from typing import Any
 
@@ -24,7 +24,7 @@ def read_token_file(path: str | Path) -> str:
     return token
 
 
-class BearerTokenInterceptor(grpc.ServerInterceptor):
+class BearerTokenInterceptor(grpc.aio.ServerInterceptor):
     """Refuse calls without ``authorization: Bearer <token>`` with UNAUTHENTICATED."""
 
     def __init__(self, token: str) -> None:
@@ -32,10 +32,10 @@ class BearerTokenInterceptor(grpc.ServerInterceptor):
             raise ValueError("the bearer token must not be empty")
         self._expected = f"Bearer {token}".encode()
 
-    def intercept_service(
-        self, continuation: Callable[[Any], Any], handler_call_details: Any
+    async def intercept_service(
+        self, continuation: Callable[[Any], Awaitable[Any]], handler_call_details: Any
     ) -> Any:
-        handler = continuation(handler_call_details)
+        handler = await continuation(handler_call_details)
         if handler is None or handler_call_details.method.startswith(_OPEN_PREFIXES):
             return handler
         presented = ""
@@ -50,8 +50,8 @@ class BearerTokenInterceptor(grpc.ServerInterceptor):
 def _refusing(handler: Any) -> Any:
     message = "this teacher service needs 'authorization: Bearer <token>' (missing or wrong)"
 
-    def refuse(request: Any, context: grpc.ServicerContext) -> Any:
-        context.abort(grpc.StatusCode.UNAUTHENTICATED, message)
+    async def refuse(request: Any, context: grpc.aio.ServicerContext) -> Any:
+        await context.abort(grpc.StatusCode.UNAUTHENTICATED, message)
 
     kinds = {
         (False, False): grpc.unary_unary_rpc_method_handler,

@@ -104,6 +104,8 @@ def hyperparameters_to_proto(values: dict[str, Any]) -> dict[str, pb.Hyperparame
         elif isinstance(value, list | tuple | np.ndarray):
             vector = pb.DoubleList(values=[float(x) for x in value])
             result[name] = pb.HyperparameterValue(vector=vector)
+        elif isinstance(value, str):
+            result[name] = pb.HyperparameterValue(text=value)
         else:
             raise ValueError(f"hyperparameter {name!r} has an unsupported value {value!r}")
     return result

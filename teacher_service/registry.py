@@ -19,7 +19,7 @@ import math
 import re
 import threading
 from collections import OrderedDict, deque
-from collections.abc import Iterator, Sequence
+from collections.abc import Callable, Iterator, Sequence
 from contextlib import contextmanager
 from dataclasses import dataclass, replace
 from typing import Any
@@ -114,7 +114,8 @@ class _Student:
         self.prior_origin = prior_origin
         self.teacher = teacher
         self.lock = threading.Lock()
-        self.changed = threading.Condition(self.lock)
+        self.watchers: dict[object, tuple[int, Callable[[CurriculumView | None], None]]] = {}
+        """WatchCurriculum subscribers: (recent_limit, deliver), see :meth:`Registry.watch`."""
         self.seq = 0
         self.next_n = 0
         self.outstanding: dict[int, np.ndarray] = {}
@@ -355,7 +356,7 @@ class Registry:
             for student in students.values():
                 with student.lock:
                     student.deleted = True
-                    student.changed.notify_all()
+                    self._notify_watchers(student, gone=True)
             self._wait(self.store.submit(Store.ops_delete_classroom(classroom_id)))
 
     # -- students ------------------------------------------------------------------------
@@ -547,7 +548,7 @@ class Registry:
                 ticket = self._submit(student, ops)
                 ack = ReportAck(False, student.teacher.episodes, changed, nxt)
                 if changed:
-                    student.changed.notify_all()
+                    self._notify_watchers(student)
         return ack, ticket
 
     def open_student(self, classroom_id: str, student_id: str) -> None:
@@ -572,25 +573,39 @@ class Registry:
             except ValueError as error:
                 raise FailedPreconditionError(str(error)) from None
 
-    def wait_for_change(
+    def watch(
         self,
         classroom_id: str,
         student_id: str,
-        after_version: int,
-        timeout: float,
-        recent_limit: int = 0,
-    ) -> CurriculumView | None:
-        """The curriculum once its version exceeds ``after_version``; None on timeout."""
+        recent_limit: int,
+        deliver: Callable[[CurriculumView | None], None],
+    ) -> tuple[CurriculumView, Callable[[], None]]:
+        """The current curriculum, and ``deliver(view)`` on every later refit or advance.
+
+        ``deliver`` runs in the thread that made the change, with the student's lock
+        held: it must only hand the view over (e.g. ``call_soon_threadsafe``). It gets
+        None when the student goes away (its classroom deleted, the service closing).
+        Returns the view and a function that stops the deliveries.
+        """
         student = self._student(classroom_id, student_id)
-        with student.changed:
-            student.changed.wait_for(
-                lambda: student.version > after_version or student.deleted or self._closed,
-                timeout,
-            )
+        token = object()
+        with student.lock:
             self._check_alive(student)
-            if student.version > after_version:
-                return self._view(student, recent_limit)
-            return None
+            student.watchers[token] = (recent_limit, deliver)
+            view = self._view(student, recent_limit)
+
+        def cancel() -> None:
+            with student.lock:
+                student.watchers.pop(token, None)
+
+        return view, cancel
+
+    def _notify_watchers(self, student: _Student, gone: bool = False) -> None:
+        """(Lock held.) Give every watcher of ``student`` its new view, or None if gone."""
+        for recent_limit, deliver in list(student.watchers.values()):
+            deliver(None if gone else self._view(student, recent_limit))
+        if gone:
+            student.watchers.clear()
 
     def _view(self, student: _Student, recent_limit: int) -> CurriculumView:
         limit = max(0, min(int(recent_limit), self.limits.recent_kept))
@@ -619,7 +634,7 @@ class Registry:
         for students in list(self._students.values()):
             for student in list(students.values()):
                 with student.lock:
-                    student.changed.notify_all()
+                    self._notify_watchers(student, gone=True)
         self.store.close()
         if self.refit_pool is not None:
             self.refit_pool.close()
@@ -693,8 +708,12 @@ class Registry:
         try:
             ticket.raise_error()
         except StoreError as error:
-            self._failed = str(error)
-            raise
+            self.check_committed_error(error)
+
+    def check_committed_error(self, error: StoreError) -> None:
+        """A write failed or timed out: memory is now ahead of the file, stop acknowledging."""
+        self._failed = str(error)
+        raise error
 
     def _wait(self, ticket: Ticket) -> None:
         try:

@@ -5,6 +5,13 @@
 >>> ...
 >>> server.stop()
 
+The server is grpc's asyncio server, running its event loop on a thread of its own, so
+that callers (``classroom serve``, the orchestrator, tests) use it like a blocking
+object. One event loop serves every stream: the sync server's thread per stream cost
+several GIL hand-offs per message (measured in ``benchmarks/teacher_service_load.py``).
+Blocking work (most unary calls, reports that refit) runs on a thread pool; see
+:mod:`teacher_service.servicer`.
+
 Requests are parsed here rather than by grpc's deserializer, so that a malformed message
 is answered with INVALID_ARGUMENT (grpc would say INTERNAL), and every exception that
 escapes the servicer goes through :func:`teacher_service.errors.status_for`.
@@ -12,12 +19,13 @@ escapes the servicer goes through :func:`teacher_service.errors.status_for`.
 
 from __future__ import annotations
 
+import asyncio
 import logging
 import sys
 import threading
-from collections.abc import Callable, Iterator
+from collections.abc import AsyncIterator, Callable, Coroutine
 from concurrent import futures
-from typing import Any
+from typing import Any, TypeVar
 
 import grpc
 from google.protobuf.message import DecodeError
@@ -30,13 +38,38 @@ from teacher_service.auth import BearerTokenInterceptor
 from teacher_service.errors import status_for
 from teacher_service.offload import RefitPool
 from teacher_service.registry import Limits, Registry
-from teacher_service.servicer import TeacherServicer
+from teacher_service.servicer import ASYNC_METHODS, EpisodeServicer, TeacherServicer
 from teacher_service.store import Store
 
 __all__ = ["DEFAULT_MAX_MESSAGE_BYTES", "TeacherServer", "create_server"]
 
 DEFAULT_MAX_MESSAGE_BYTES = 16 * 1024 * 1024
+BLOCKING_THREADS = 32
+"""Threads for the blocking calls (unary methods, refitting reports, snapshots)."""
 log = logging.getLogger("teacher_service")
+T = TypeVar("T")
+
+
+class _LoopThread:
+    """An asyncio event loop running forever on a daemon thread."""
+
+    def __init__(self) -> None:
+        self.loop = asyncio.new_event_loop()
+        self.thread = threading.Thread(target=self._run, name="teacher-loop", daemon=True)
+        self.thread.start()
+
+    def _run(self) -> None:
+        asyncio.set_event_loop(self.loop)
+        self.loop.run_forever()
+
+    def call(self, coroutine: Coroutine[Any, Any, T], timeout: float | None = None) -> T:
+        """Run ``coroutine`` on the loop and wait for its result."""
+        return asyncio.run_coroutine_threadsafe(coroutine, self.loop).result(timeout)
+
+    def close(self) -> None:
+        self.loop.call_soon_threadsafe(self.loop.stop)
+        self.thread.join()
+        self.loop.close()
 
 
 class TeacherServer:
@@ -44,31 +77,39 @@ class TeacherServer:
 
     def __init__(
         self,
-        grpc_server: grpc.Server,
+        loop: _LoopThread,
+        grpc_server: grpc.aio.Server,
         registry: Registry,
-        health_servicer: health.HealthServicer,
+        health_servicer: Any,
+        executor: futures.ThreadPoolExecutor,
         stopping: threading.Event,
     ) -> None:
+        self._loop = loop
         self.grpc_server = grpc_server
         self.registry = registry
         self.health = health_servicer
+        self._executor = executor
         self._stopping = stopping
         self._stopped = threading.Event()
 
     def start(self) -> None:
-        self.grpc_server.start()
+        self._loop.call(self.grpc_server.start())
+        self._loop.call(self._set_health(health_pb2.HealthCheckResponse.SERVING))
+
+    async def _set_health(self, status: Any) -> None:
         for name in ("", SERVICE_NAME):
-            self.health.set(name, health_pb2.HealthCheckResponse.SERVING)
+            await self.health.set(name, status)
 
     def stop(self, grace: float | None = 5.0) -> None:
         """NOT_SERVING, refuse new calls, let running ones finish, commit, close the store."""
         if self._stopped.is_set():
             return
-        for name in ("", SERVICE_NAME):
-            self.health.set(name, health_pb2.HealthCheckResponse.NOT_SERVING)
-        self._stopping.set()
-        self.grpc_server.stop(grace).wait()
+        self._loop.call(self._set_health(health_pb2.HealthCheckResponse.NOT_SERVING))
+        self._stopping.set()  # ends WatchCurriculum calls at their next poll
+        self._loop.call(self.grpc_server.stop(grace))
+        self._executor.shutdown(wait=True)
         self.registry.close()
+        self._loop.close()
         self._stopped.set()
 
     def wait_for_termination(self, timeout: float | None = None) -> bool:
@@ -94,21 +135,62 @@ def create_server(
     ``db`` is an SQLite path (or ``":memory:"``); an existing file is reloaded, each
     student continuing exactly where its last acknowledged request left it. ``token``
     makes every call but health require ``authorization: Bearer <token>``; ``tls_cert``
-    and ``tls_key`` (PEM bytes) serve TLS. Each stream holds one of ``max_workers``
-    threads; calls beyond that many are refused with RESOURCE_EXHAUSTED. With
-    ``refit_workers`` > 0, ALP-GMM refits run in that many worker processes
-    (:mod:`teacher_service.offload`) instead of holding the server's GIL.
+    and ``tls_key`` (PEM bytes) serve TLS. At most ``max_workers`` calls run at once;
+    calls beyond that many are refused with RESOURCE_EXHAUSTED. With ``refit_workers`` >
+    0, ALP-GMM refits run in that many worker processes (:mod:`teacher_service.offload`)
+    instead of holding the server's GIL.
     """
     if (tls_cert is None) != (tls_key is None):
         raise ValueError("TLS needs both a certificate and its private key")
     if registry is None:
         pool = RefitPool(refit_workers) if refit_workers > 0 else None
         registry = Registry(Store(db, sync=sync), limits, refit_pool=pool)
+    registry.store.start_committer()  # acknowledgements await commits, nobody leads them
     stopping = threading.Event()
-    servicer = TeacherServicer(registry, stopping)
+    executor = futures.ThreadPoolExecutor(BLOCKING_THREADS, thread_name_prefix="teacher-rpc")
+    loop = _LoopThread()
+    try:
+        grpc_server, health_servicer, port = loop.call(
+            _build(
+                address,
+                TeacherServicer(registry),
+                EpisodeServicer(registry, executor, stopping),
+                executor,
+                token,
+                tls_cert,
+                tls_key,
+                max_workers,
+                max_message_bytes,
+            )
+        )
+    except BaseException:
+        loop.close()
+        executor.shutdown()
+        registry.close()
+        raise
+    if port == 0:
+        loop.close()
+        executor.shutdown()
+        registry.close()
+        raise ValueError(f"cannot listen on {address!r} (address in use or invalid)")
+    server = TeacherServer(loop, grpc_server, registry, health_servicer, executor, stopping)
+    return server, port
+
+
+async def _build(
+    address: str,
+    servicer: TeacherServicer,
+    episodes: EpisodeServicer,
+    executor: futures.Executor,
+    token: str | None,
+    tls_cert: bytes | None,
+    tls_key: bytes | None,
+    max_workers: int,
+    max_message_bytes: int,
+) -> tuple[grpc.aio.Server, Any, int]:
+    """Create the asyncio server on the running loop (grpc.aio binds it to that loop)."""
     interceptors = [BearerTokenInterceptor(token)] if token else []
-    grpc_server = grpc.server(
-        futures.ThreadPoolExecutor(max_workers=max_workers, thread_name_prefix="teacher-rpc"),
+    grpc_server = grpc.aio.server(
         interceptors=interceptors,
         options=[
             ("grpc.max_receive_message_length", max_message_bytes),
@@ -117,34 +199,39 @@ def create_server(
         ],
         maximum_concurrent_rpcs=max_workers,
     )
-    grpc_server.add_generic_rpc_handlers((_generic_handler(servicer),))
-    health_servicer = health.HealthServicer(experimental_non_blocking=True)
+    grpc_server.add_generic_rpc_handlers((_generic_handler(servicer, episodes, executor),))
+    health_servicer = health.aio.HealthServicer()
     health_pb2_grpc.add_HealthServicer_to_server(health_servicer, grpc_server)
     for name in ("", SERVICE_NAME):
-        health_servicer.set(name, health_pb2.HealthCheckResponse.NOT_SERVING)
+        await health_servicer.set(name, health_pb2.HealthCheckResponse.NOT_SERVING)
     reflection.enable_server_reflection(
         (SERVICE_NAME, health.SERVICE_NAME, reflection.SERVICE_NAME), grpc_server
     )
-    if tls_cert is not None and tls_key is not None:
-        credentials = grpc.ssl_server_credentials([(tls_key, tls_cert)])
-        port = grpc_server.add_secure_port(address, credentials)
-    else:
-        port = grpc_server.add_insecure_port(address)
-    if port == 0:
-        registry.close()
-        raise ValueError(f"cannot listen on {address!r} (address in use or invalid)")
-    return TeacherServer(grpc_server, registry, health_servicer, stopping), port
+    try:
+        if tls_cert is not None and tls_key is not None:
+            credentials = grpc.ssl_server_credentials([(tls_key, tls_cert)])
+            port = grpc_server.add_secure_port(address, credentials)
+        else:
+            port = grpc_server.add_insecure_port(address)
+    except RuntimeError:  # grpc.aio raises where the sync server returned 0
+        port = 0
+    return grpc_server, health_servicer, port
 
 
 # -- one handler per method, with parsing and error mapping ------------------------------
 
 
-def _generic_handler(servicer: TeacherServicer) -> grpc.GenericRpcHandler:
+def _generic_handler(
+    servicer: TeacherServicer, episodes: EpisodeServicer, executor: futures.Executor
+) -> grpc.GenericRpcHandler:
     service = pb.DESCRIPTOR.services_by_name["TeacherService"]
     handlers = {}
     for method in service.methods:
         request_class = getattr(pb, method.input_type.name)
-        behaviour = getattr(servicer, method.name)
+        if method.name in ASYNC_METHODS:
+            behaviour = getattr(episodes, method.name)
+        else:
+            behaviour = _in_thread(getattr(servicer, method.name), executor)
         handlers[method.name] = _method_handler(
             method.name,
             behaviour,
@@ -153,6 +240,16 @@ def _generic_handler(servicer: TeacherServicer) -> grpc.GenericRpcHandler:
             method.server_streaming,
         )
     return grpc.method_handlers_generic_handler(SERVICE_NAME, handlers)
+
+
+def _in_thread(body: Callable[..., T], executor: futures.Executor) -> Callable[..., Any]:
+    """A coroutine method that runs the blocking ``body`` on ``executor``."""
+
+    async def behaviour(request: Any, context: Any) -> T:
+        loop = asyncio.get_running_loop()
+        return await loop.run_in_executor(executor, body, request, context)
+
+    return behaviour
 
 
 def _parse(request_class: type, raw: bytes, name: str) -> Any:
@@ -164,11 +261,11 @@ def _parse(request_class: type, raw: bytes, name: str) -> Any:
     return message
 
 
-def _abort(context: grpc.ServicerContext, name: str, error: BaseException) -> None:
+async def _abort(context: grpc.aio.ServicerContext, name: str, error: BaseException) -> None:
     code, message = status_for(error)
     if code == grpc.StatusCode.INTERNAL:
         log.error("%s failed", name, exc_info=(type(error), error, error.__traceback__))
-    context.abort(code, message)
+    await context.abort(code, message)
 
 
 def _method_handler(
@@ -178,8 +275,8 @@ def _method_handler(
     client_streaming: bool,
     server_streaming: bool,
 ) -> grpc.RpcMethodHandler:
-    def requests(raw_iterator: Iterator[bytes]) -> Iterator[Any]:
-        for raw in raw_iterator:
+    async def requests(raw_iterator: AsyncIterator[bytes]) -> AsyncIterator[Any]:
+        async for raw in raw_iterator:
             yield _parse(request_class, raw, name)
 
     def request_of(raw: Any) -> Any:
@@ -188,13 +285,14 @@ def _method_handler(
     serialize = _serialize
     if server_streaming:
 
-        def streaming(raw: Any, context: grpc.ServicerContext) -> Iterator[Any]:
+        async def streaming(raw: Any, context: grpc.aio.ServicerContext) -> AsyncIterator[Any]:
             try:
-                yield from behaviour(request_of(raw), context)
-            except grpc.RpcError:
-                return  # the client cancelled or went away while we read its stream
+                async for response in behaviour(request_of(raw), context):
+                    yield response
+            except grpc.aio.AbortError:
+                raise
             except Exception as error:
-                _abort(context, name, error)
+                await _abort(context, name, error)
 
         make = (
             grpc.stream_stream_rpc_method_handler
@@ -203,11 +301,13 @@ def _method_handler(
         )
         return make(streaming, request_deserializer=None, response_serializer=serialize)
 
-    def unary(raw: Any, context: grpc.ServicerContext) -> Any:
+    async def unary(raw: Any, context: grpc.aio.ServicerContext) -> Any:
         try:
-            return behaviour(request_of(raw), context)
+            return await behaviour(request_of(raw), context)
+        except grpc.aio.AbortError:
+            raise
         except Exception as error:
-            _abort(context, name, error)
+            await _abort(context, name, error)
 
     make = (
         grpc.stream_unary_rpc_method_handler

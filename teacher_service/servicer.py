@@ -1,5 +1,12 @@
 """The gRPC servicer: convert the request, call the registry, convert the answer back.
 
+Two layers. :class:`TeacherServicer` holds the plain (blocking) method bodies; the
+asyncio server runs them on a thread pool. :class:`EpisodeServicer` adds the hot paths
+(``RunEpisodes``, ``ReportEpisode``, ``SampleTask``) and ``WatchCurriculum`` as
+coroutines: a report is applied right on the event loop (tens of microseconds, no thread
+hand-off) and its acknowledgement awaits the store's group commit; only a report that
+would block (its student busy, a refit or a snapshot due) goes to the thread pool.
+
 No status codes here: whatever the registry or a converter raises is mapped by
 :func:`teacher_service.errors.status_for`, applied to every method in
 :mod:`teacher_service.server`.
@@ -7,24 +14,36 @@ No status codes here: whatever the registry or a converter raises is mapped by
 
 from __future__ import annotations
 
+import asyncio
 import threading
-from collections.abc import Iterator
-from typing import Any
+from collections.abc import AsyncIterator, Callable
+from concurrent.futures import Executor
+from functools import partial
+from typing import Any, TypeVar
 
 from teacher_service import convert
 from teacher_service.api import teacher_pb2 as pb
-from teacher_service.api import teacher_pb2_grpc as pb_grpc
-from teacher_service.registry import Registry
+from teacher_service.errors import StoreError
+from teacher_service.models import CurriculumView, IssuedTask, ReportAck
+from teacher_service.registry import Busy, Registry
+from teacher_service.store import Ticket
 
-__all__ = ["TeacherServicer"]
+__all__ = ["ASYNC_METHODS", "EpisodeServicer", "TeacherServicer"]
 
 _WATCH_POLL_S = 0.5
+"""How often an idle WatchCurriculum call checks whether the server is stopping."""
+
+ASYNC_METHODS = ("RunEpisodes", "ReportEpisode", "SampleTask", "WatchCurriculum")
+"""The methods :class:`EpisodeServicer` serves as coroutines; the rest run in threads."""
+
+T = TypeVar("T")
 
 
-class TeacherServicer(pb_grpc.TeacherServiceServicer):
-    def __init__(self, registry: Registry, stopping: threading.Event) -> None:
+class TeacherServicer:
+    """The blocking method bodies, one per RPC (run on the server's thread pool)."""
+
+    def __init__(self, registry: Registry) -> None:
         self.registry = registry
-        self.stopping = stopping
 
     # -- classrooms and students -----------------------------------------------------
 
@@ -100,42 +119,6 @@ class TeacherServicer(pb_grpc.TeacherServiceServicer):
             response.next.CopyFrom(convert.task_to_proto(ack.next))
         return response
 
-    def RunEpisodes(
-        self, request_iterator: Iterator[pb.RunEpisodesRequest], context: Any
-    ) -> Iterator[pb.RunEpisodesResponse]:
-        first = next(request_iterator, None)
-        if first is None:
-            return
-        if first.WhichOneof("kind") != "open":
-            raise ValueError("the first message of RunEpisodes must be 'open' (which student)")
-        classroom_id, student_id = first.open.classroom_id, first.open.student_id
-        self.registry.open_student(classroom_id, student_id)
-        if first.open.first_task:
-            task = self.registry.sample_task(classroom_id, student_id)
-            yield pb.RunEpisodesResponse(task=convert.task_to_proto(task))
-        else:
-            yield pb.RunEpisodesResponse()
-        for request in request_iterator:
-            if request.WhichOneof("kind") != "result":
-                raise ValueError("RunEpisodes takes one 'open' message, then only results")
-            result = request.result
-            ack = self.registry.report_episode(
-                classroom_id,
-                student_id,
-                result.task_id,
-                result.reward,
-                task=list(result.task) or None,
-                next_task=True,
-            )
-            # A duplicate whose answer is no longer outstanding still gets a task to run.
-            nxt = ack.next or self.registry.sample_task(classroom_id, student_id)
-            yield pb.RunEpisodesResponse(
-                task=convert.task_to_proto(nxt),
-                duplicate=ack.duplicate,
-                episodes=ack.episodes,
-                curriculum_changed=ack.curriculum_changed,
-            )
-
     # -- curriculum --------------------------------------------------------------------
 
     def GetCurriculumState(
@@ -150,15 +133,161 @@ class TeacherServicer(pb_grpc.TeacherServiceServicer):
         prior = self.registry.export_prior(request.classroom_id, request.student_id)
         return convert.prior_to_proto(prior)
 
-    def WatchCurriculum(
+
+class EpisodeServicer:
+    """The coroutine methods of the asyncio server (see the module docstring)."""
+
+    def __init__(self, registry: Registry, executor: Executor, stopping: threading.Event):
+        self.registry = registry
+        self.executor = executor
+        self.stopping = stopping
+
+    async def in_thread(self, function: Callable[..., T], *args: Any) -> T:
+        loop = asyncio.get_running_loop()
+        return await loop.run_in_executor(self.executor, partial(function, *args))
+
+    async def committed(self, ticket: Ticket) -> None:
+        """Wait (without blocking the loop) until ``ticket``'s write is committed."""
+        if not ticket.done:
+            loop = asyncio.get_running_loop()
+            done = loop.create_future()
+            ticket.add_done_callback(partial(_wake, loop, done))
+            timeout = self.registry.limits.commit_timeout_s
+            try:
+                await asyncio.wait_for(done, timeout)
+            except TimeoutError:
+                error = StoreError(f"the store did not commit within {timeout} s")
+                self.registry.check_committed_error(error)
+        self.registry.check_committed(ticket)
+
+    async def sample(self, classroom_id: str, student_id: str) -> IssuedTask:
+        try:
+            task, ticket = self.registry.sample_task_nowait(classroom_id, student_id, False)
+        except Busy:
+            return await self.in_thread(self.registry.sample_task, classroom_id, student_id)
+        await self.committed(ticket)
+        return task
+
+    async def report(
+        self,
+        classroom_id: str,
+        student_id: str,
+        task_id: str,
+        reward: float,
+        task: list[float] | None,
+        next_task: bool,
+    ) -> ReportAck:
+        """``registry.report_episode(...)``: inline if it cannot block, else in a thread."""
+        args = (classroom_id, student_id, task_id, reward, task, next_task)
+        try:
+            ack, ticket = self.registry.report_episode_nowait(*args, blocking=False)
+        except Busy:
+            return await self.in_thread(self.registry.report_episode, *args)
+        await self.committed(ticket)
+        return ack
+
+    # -- the RPCs ------------------------------------------------------------------------
+
+    async def SampleTask(self, request: pb.SampleTaskRequest, context: Any) -> pb.Task:
+        task = await self.sample(request.classroom_id, request.student_id)
+        return convert.task_to_proto(task)
+
+    async def ReportEpisode(
+        self, request: pb.ReportEpisodeRequest, context: Any
+    ) -> pb.ReportEpisodeResponse:
+        if not request.HasField("result"):
+            raise ValueError("ReportEpisode needs a result (task_id and reward)")
+        result = request.result
+        ack = await self.report(
+            request.classroom_id,
+            request.student_id,
+            result.task_id,
+            result.reward,
+            list(result.task) or None,
+            request.next_task,
+        )
+        response = pb.ReportEpisodeResponse(
+            duplicate=ack.duplicate,
+            episodes=ack.episodes,
+            curriculum_changed=ack.curriculum_changed,
+        )
+        if ack.next is not None:
+            response.next.CopyFrom(convert.task_to_proto(ack.next))
+        return response
+
+    async def RunEpisodes(
+        self, requests: AsyncIterator[pb.RunEpisodesRequest], context: Any
+    ) -> AsyncIterator[pb.RunEpisodesResponse]:
+        first = await anext(requests, None)
+        if first is None:
+            return
+        if first.WhichOneof("kind") != "open":
+            raise ValueError("the first message of RunEpisodes must be 'open' (which student)")
+        classroom_id, student_id = first.open.classroom_id, first.open.student_id
+        self.registry.open_student(classroom_id, student_id)
+        if first.open.first_task:
+            task = await self.sample(classroom_id, student_id)
+            yield pb.RunEpisodesResponse(task=convert.task_to_proto(task))
+        else:
+            yield pb.RunEpisodesResponse()
+        async for request in requests:
+            if request.WhichOneof("kind") != "result":
+                raise ValueError("RunEpisodes takes one 'open' message, then only results")
+            result = request.result
+            ack = await self.report(
+                classroom_id,
+                student_id,
+                result.task_id,
+                result.reward,
+                list(result.task) or None,
+                True,
+            )
+            # A duplicate whose answer is no longer outstanding still gets a task to run.
+            nxt = ack.next or await self.sample(classroom_id, student_id)
+            yield pb.RunEpisodesResponse(
+                task=convert.task_to_proto(nxt),
+                duplicate=ack.duplicate,
+                episodes=ack.episodes,
+                curriculum_changed=ack.curriculum_changed,
+            )
+
+    async def WatchCurriculum(
         self, request: pb.WatchCurriculumRequest, context: Any
-    ) -> Iterator[pb.CurriculumState]:
-        cid, sid, recent = request.classroom_id, request.student_id, request.recent_limit
-        view = self.registry.curriculum(cid, sid, recent)
-        yield convert.curriculum_to_proto(view)
-        version = view.version
-        while context.is_active() and not self.stopping.is_set():
-            changed = self.registry.wait_for_change(cid, sid, version, _WATCH_POLL_S, recent)
-            if changed is not None:
-                version = changed.version
+    ) -> AsyncIterator[pb.CurriculumState]:
+        cid, sid = request.classroom_id, request.student_id
+        loop = asyncio.get_running_loop()
+        changes: asyncio.Queue[CurriculumView | None] = asyncio.Queue()
+
+        def deliver(view: CurriculumView | None) -> None:  # in the changing thread
+            try:
+                loop.call_soon_threadsafe(changes.put_nowait, view)
+            except RuntimeError:  # the loop is closed: the server has stopped
+                pass
+
+        view, cancel = self.registry.watch(cid, sid, request.recent_limit, deliver)
+        try:
+            yield convert.curriculum_to_proto(view)
+            while not self.stopping.is_set():
+                try:
+                    changed = await asyncio.wait_for(changes.get(), _WATCH_POLL_S)
+                except TimeoutError:
+                    continue
+                if changed is None:  # deleted, or the service closes: say which
+                    self.registry.open_student(cid, sid)
+                    return
                 yield convert.curriculum_to_proto(changed)
+        finally:
+            cancel()
+
+
+def _wake(loop: asyncio.AbstractEventLoop, done: asyncio.Future[None]) -> None:
+    """Called in the committing thread: resolve ``done`` on its loop."""
+    try:
+        loop.call_soon_threadsafe(_resolve, done)
+    except RuntimeError:  # the loop is closed: the server has stopped
+        pass
+
+
+def _resolve(done: asyncio.Future[None]) -> None:
+    if not done.done():  # the call may have been cancelled meanwhile
+        done.set_result(None)
