@@ -222,6 +222,8 @@ def fit_mixtures(
     ks = tuple(int(k) for k in components)
     if not ks or min(ks) < 1:
         raise ValueError(f"components must be positive sizes, got {ks}")
+    if max_iter < 0:
+        raise ValueError(f"max_iter must be >= 0 (0: the k-means initialisation), got {max_iter}")
     layout = _Layout.of(ks)
     # EM and k-means are translation-equivariant (reg_covar is added to covariances, not
     # positions), so work on centred data: it keeps the expanded quadratic forms below
