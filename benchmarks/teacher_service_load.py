@@ -18,6 +18,7 @@
 from __future__ import annotations
 
 import argparse
+import asyncio
 import multiprocessing as mp
 import os
 import signal
@@ -51,23 +52,12 @@ def reward_of(task: np.ndarray) -> float:
 # -- servers (subprocesses) ------------------------------------------------------------
 
 
-def echo_main(port_file: str) -> None:
-    """A plain grpcio server answering RunEpisodes with a fixed task: the reference."""
-    limit_threads(1, include_torch=False)
+def _echo_handler(run: Any) -> Any:
     import grpc
 
     from teacher_service.api import teacher_pb2 as pb
 
-    def run(requests: Iterator[Any], context: Any) -> Iterator[Any]:
-        episodes = 0
-        for request in requests:
-            if request.WhichOneof("kind") == "result":
-                episodes += 1
-            yield pb.RunEpisodesResponse(
-                task=pb.Task(task_id=f"t1.{episodes}", values=[1.5, 3.0]), episodes=episodes
-            )
-
-    handler = grpc.method_handlers_generic_handler(
+    return grpc.method_handlers_generic_handler(
         "classroom.v1.TeacherService",
         {
             "RunEpisodes": grpc.stream_stream_rpc_method_handler(
@@ -77,15 +67,60 @@ def echo_main(port_file: str) -> None:
             )
         },
     )
-    server = grpc.server(futures.ThreadPoolExecutor(max_workers=512))
-    server.add_generic_rpc_handlers((handler,))
-    port = server.add_insecure_port("127.0.0.1:0")
-    server.start()
-    Path(port_file).write_text(str(port))
+
+
+def echo_main(flavour: str, port_file: str) -> None:
+    """A plain grpcio server answering RunEpisodes with a fixed task: the reference.
+
+    ``sync`` is grpc's thread-per-stream server, ``aio`` its asyncio server (the one the
+    teacher service runs on); the faster of the two is the reference for the ratio.
+    """
+    limit_threads(1, include_torch=False)
+    import grpc
+
+    from teacher_service.api import teacher_pb2 as pb
+
+    def answer(request: Any, episodes: int) -> Any:
+        return pb.RunEpisodesResponse(
+            task=pb.Task(task_id=f"t1.{episodes}", values=[1.5, 3.0]), episodes=episodes
+        )
+
     stop = threading.Event()
     signal.signal(signal.SIGTERM, lambda *_: stop.set())
-    stop.wait()
-    server.stop(1).wait()
+    if flavour == "sync":
+
+        def run(requests: Iterator[Any], context: Any) -> Iterator[Any]:
+            episodes = 0
+            for request in requests:
+                episodes += request.WhichOneof("kind") == "result"
+                yield answer(request, episodes)
+
+        server = grpc.server(futures.ThreadPoolExecutor(max_workers=512))
+        server.add_generic_rpc_handlers((_echo_handler(run),))
+        port = server.add_insecure_port("127.0.0.1:0")
+        server.start()
+        Path(port_file).write_text(str(port))
+        stop.wait()
+        server.stop(1).wait()
+        return
+
+    async def run_aio(requests: Any, context: Any) -> Any:
+        episodes = 0
+        async for request in requests:
+            episodes += request.WhichOneof("kind") == "result"
+            yield answer(request, episodes)
+
+    async def serve() -> None:
+        server = grpc.aio.server()
+        server.add_generic_rpc_handlers((_echo_handler(run_aio),))
+        port = server.add_insecure_port("127.0.0.1:0")
+        await server.start()
+        Path(port_file).write_text(str(port))
+        while not stop.is_set():
+            await asyncio.sleep(0.1)
+        await server.stop(1)
+
+    asyncio.run(serve())
 
 
 def serve_command(db: Path, *extra: str) -> list[str]:
@@ -110,11 +145,13 @@ def stop_server(process: subprocess.Popen[str]) -> None:
     process.communicate(timeout=60)
 
 
-def start_echo() -> tuple[subprocess.Popen[str], str]:
+def start_echo(flavour: str) -> tuple[subprocess.Popen[str], str]:
     with tempfile.TemporaryDirectory() as folder:
         port_file = Path(folder) / "port"
         process = subprocess.Popen(
-            [sys.executable, __file__, "--echo-server", str(port_file)], cwd=ROOT, text=True
+            [sys.executable, __file__, "--echo-server", flavour, str(port_file)],
+            cwd=ROOT,
+            text=True,
         )
         deadline = time.monotonic() + 60
         while not port_file.exists() or not port_file.read_text():
@@ -127,17 +164,64 @@ def start_echo() -> tuple[subprocess.Popen[str], str]:
 # -- load (client processes, one thread per student) -----------------------------------
 
 
+def process_tree_cpu_s(pid: int) -> float:
+    """CPU seconds (user + system) used so far by process ``pid`` and its live children."""
+    ticks = os.sysconf("SC_CLK_TCK")
+    total = 0.0
+    pending = [pid]
+    while pending:
+        current = pending.pop()
+        try:
+            fields = Path(f"/proc/{current}/stat").read_text().rsplit(")", 1)[1].split()
+            total += (int(fields[11]) + int(fields[12])) / ticks  # utime, stime
+            for task in Path(f"/proc/{current}/task").iterdir():
+                pending.extend(int(c) for c in (task / "children").read_text().split())
+        except (FileNotFoundError, ProcessLookupError):
+            continue  # it exited meanwhile
+    return total
+
+
 def client_main(
-    address: str, students: list[str], warmups: list[int], episodes: int, start: Any, out: Any
+    kind: str,
+    address: str,
+    students: list[str],
+    warmups: list[int],
+    episodes: int,
+    interval_s: float,
+    start: Any,
+    out: Any,
 ) -> None:
+    """One client process running ``students``, each with its own RunEpisodes stream.
+
+    ``kind`` ``sync``: a thread per student using :class:`TeacherClient`'s episode stream,
+    as a Ray worker does; ``aio``: one asyncio loop driving every stream with grpc's
+    asyncio client, a cheaper load generator (its CPU is shared with the server here).
+    With ``interval_s`` > 0 each student reports on a fixed schedule (one report every
+    ``interval_s``, as a student that spends that long on each episode), so latency is
+    measured at a known offered load instead of at saturation.
+    """
     limit_threads(1, include_torch=False)
+    run = _sync_students if kind == "sync" else _aio_students
+    results, cpu_s = run(address, students, warmups, episodes, interval_s, start, out)
+    out.put(("done", (results, cpu_s)))
+
+
+def _sync_students(
+    address: str,
+    students: list[str],
+    warmups: list[int],
+    episodes: int,
+    interval_s: float,
+    start: Any,
+    out: Any,
+) -> tuple[list[tuple[float, bool]], float]:
     from teacher_service.client import TeacherClient
 
     results: list[tuple[float, bool]] = []
     lock = threading.Lock()
     ready = threading.Barrier(len(students) + 1)
 
-    def student_loop(student: str, warmup: int) -> None:
+    def student_loop(index: int, student: str, warmup: int) -> None:
         client = TeacherClient(address, timeout=30)
         own: list[tuple[float, bool]] = []
         with client.episodes(CLASSROOM, student) as stream:
@@ -146,7 +230,12 @@ def client_main(
                 task = stream.report(task.task_id, reward_of(task.values))
             ready.wait()
             start.wait()
+            # Spread the students' schedules over one interval.
+            due = time.perf_counter() + interval_s * index / len(students)
             for _ in range(episodes):
+                if interval_s > 0:
+                    time.sleep(max(0.0, due - time.perf_counter()))
+                    due += interval_s
                 t0 = time.perf_counter()
                 task = stream.report(task.task_id, reward_of(task.values))
                 assert stream.last is not None
@@ -156,24 +245,107 @@ def client_main(
             results.extend(own)
 
     threads = [
-        threading.Thread(target=student_loop, args=(s, w))
-        for s, w in zip(students, warmups, strict=True)
+        threading.Thread(target=student_loop, args=(i, s, w))
+        for i, (s, w) in enumerate(zip(students, warmups, strict=True))
     ]
     for thread in threads:
         thread.start()
     ready.wait()
     out.put(("ready", None))
+    start.wait()
+    cpu0 = time.process_time()
     for thread in threads:
         thread.join()
-    out.put(("done", results))
+    return results, time.process_time() - cpu0
+
+
+def _aio_students(
+    address: str,
+    students: list[str],
+    warmups: list[int],
+    episodes: int,
+    interval_s: float,
+    start: Any,
+    out: Any,
+) -> tuple[list[tuple[float, bool]], float]:
+    import grpc
+
+    from teacher_service.api import teacher_pb2 as pb
+    from teacher_service.api import teacher_pb2_grpc as pb_grpc
+
+    results: list[tuple[float, bool]] = []
+
+    async def main() -> float:
+        channel = grpc.aio.insecure_channel(address)
+        stub = pb_grpc.TeacherServiceStub(channel)
+        warmed = 0
+        all_warm, go = asyncio.Event(), asyncio.Event()
+
+        async def student_loop(index: int, student: str, warmup: int) -> None:
+            nonlocal warmed
+            call = stub.RunEpisodes()
+            opening = pb.RunEpisodesRequest.Open(
+                classroom_id=CLASSROOM, student_id=student, first_task=True
+            )
+            await call.write(pb.RunEpisodesRequest(open=opening))
+            response = await call.read()
+
+            async def report(response: Any) -> Any:
+                task = response.task
+                result = pb.EpisodeResult(task_id=task.task_id, reward=reward_of(task.values))
+                await call.write(pb.RunEpisodesRequest(result=result))
+                return await call.read()
+
+            for _ in range(warmup):
+                response = await report(response)
+            warmed += 1
+            if warmed == len(students):
+                all_warm.set()
+            await go.wait()
+            loop = asyncio.get_running_loop()
+            due = loop.time() + interval_s * index / len(students)
+            for _ in range(episodes):
+                if interval_s > 0:
+                    await asyncio.sleep(max(0.0, due - loop.time()))
+                    due += interval_s
+                t0 = time.perf_counter()
+                response = await report(response)
+                results.append((time.perf_counter() - t0, response.curriculum_changed))
+            await call.done_writing()
+
+        tasks = [
+            asyncio.create_task(student_loop(i, s, w))
+            for i, (s, w) in enumerate(zip(students, warmups, strict=True))
+        ]
+        await all_warm.wait()
+        out.put(("ready", None))
+        await asyncio.get_running_loop().run_in_executor(None, start.wait)
+        cpu0 = time.process_time()
+        go.set()
+        await asyncio.gather(*tasks)
+        cpu_s = time.process_time() - cpu0
+        await channel.close()
+        return cpu_s
+
+    return results, asyncio.run(main())
 
 
 def run_load(
-    address: str, n_students: int, processes: int, warmup: int, episodes: int, stagger: int
+    client: str,
+    address: str,
+    server_pid: int,
+    n_students: int,
+    processes: int,
+    warmup: int,
+    episodes: int,
+    stagger: int,
+    rate: float = 0.0,
 ):
     """Each student warms up ``warmup`` + a share of ``stagger`` episodes, so that their
     refits (every ``stagger`` = fit_rate episodes) are spread in time as they would be for
-    students that did not all start at the same instant."""
+    students that did not all start at the same instant. ``rate`` > 0 paces the students
+    to that many reports per second in all (0: as fast as they can)."""
+    interval_s = n_students / rate if rate > 0 else 0.0
     ctx = mp.get_context("spawn")
     start = ctx.Event()
     out = ctx.Queue()
@@ -182,7 +354,16 @@ def run_load(
     workers = [
         ctx.Process(
             target=client_main,
-            args=(address, names[p::processes], warmups[p::processes], episodes, start, out),
+            args=(
+                client,
+                address,
+                names[p::processes],
+                warmups[p::processes],
+                episodes,
+                interval_s,
+                start,
+                out,
+            ),
         )
         for p in range(processes)
     ]
@@ -190,13 +371,17 @@ def run_load(
         worker.start()
     for _ in workers:
         assert out.get(timeout=600)[0] == "ready"
+    server_cpu0 = process_tree_cpu_s(server_pid)
     t0 = time.perf_counter()
     start.set()
     results: list[tuple[float, bool]] = []
+    client_cpu = 0.0
     for _ in workers:
-        _, chunk = out.get(timeout=1800)
+        _, (chunk, cpu) = out.get(timeout=1800)
         results.extend(chunk)
+        client_cpu += cpu
     elapsed = time.perf_counter() - t0
+    server_cpu = process_tree_cpu_s(server_pid) - server_cpu0
     for worker in workers:
         worker.join()
     latencies = np.array([r[0] for r in results])
@@ -210,6 +395,8 @@ def run_load(
         "max_ms": 1e3 * float(latencies[~refit].max()),
         "refits": int(refit.sum()),
         "refit_p50_ms": 1e3 * float(np.median(latencies[refit])) if refit.any() else float("nan"),
+        "server_us": 1e6 * server_cpu / len(results),
+        "client_us": 1e6 * client_cpu / len(results),
     }
 
 
@@ -290,6 +477,42 @@ def time_restart(path: Path) -> dict[str, float]:
     return {"students": n, "registry_load_s": load_s, "serve_to_first_answer_s": serve_s}
 
 
+def print_load(
+    args: Any,
+    scenarios: list[tuple[str, float]],
+    results: list[dict],
+    echoes: dict[str, list[dict]],
+) -> None:
+    print(
+        f"\nload: {args.students} streaming students ({args.algorithm}), "
+        f"{args.episodes} timed episodes each after {args.warmup}+ warm-up "
+        f"(staggered over {args.stagger}), refit workers {args.refit_workers}, "
+        f"{args.client_processes} client processes"
+    )
+    header = f"{'server':<18}{'client':<7}{'load':<12}{'reports/s':>10}{'p50 ms':>8}"
+    header += f"{'p99 ms':>8}{'max ms':>8}{'refits':>7}{'refit p50':>10}"
+    print(header + f"{'server us':>10}{'client us':>10}")
+    for i, ((client, rate), result) in enumerate(zip(scenarios, results, strict=True)):
+        load = f"paced {rate:.0f}/s" if rate > 0 else "saturated"
+        rows = [("teacher service", result)]
+        rows += [(f"grpcio echo {f}", echoes[f][i]) for f in ("sync", "aio")]
+        for name, r in rows:
+            print(
+                f"{name:<18}{client:<7}{load:<12}{r['rate']:>10.0f}{r['p50_ms']:>8.2f}"
+                f"{r['p99_ms']:>8.2f}{r['max_ms']:>8.2f}{r['refits']:>7}"
+                f"{r['refit_p50_ms']:>10.1f}{r['server_us']:>10.0f}{r['client_us']:>10.0f}"
+            )
+        if rate == 0:
+            best = max(echoes[f][i]["rate"] for f in ("sync", "aio"))
+            print(
+                f"  -> ratio teacher / faster echo ({client} client): {result['rate'] / best:.2f}"
+            )
+    print(
+        "p50/p99/max exclude the reports that triggered a refit; server/client us = CPU "
+        "microseconds per report (the server's includes its refit workers)"
+    )
+
+
 # -- main ----------------------------------------------------------------------------------
 
 
@@ -300,6 +523,14 @@ def main() -> None:
     parser.add_argument("--warmup", type=int, default=50, help="episodes per student, untimed")
     parser.add_argument("--episodes", type=int, default=450, help="timed episodes per student")
     parser.add_argument("--algorithm", default="alp-gmm")
+    parser.add_argument(
+        "--rates",
+        type=float,
+        nargs="*",
+        default=[1000.0, 2000.0],
+        help="offered reports/s of the paced runs (each student reports on a fixed "
+        "schedule, with the sync client); none: skip them",
+    )
     parser.add_argument(
         "--stagger",
         type=int,
@@ -323,10 +554,17 @@ def main() -> None:
     parser.add_argument("--skip-load", action="store_true")
     parser.add_argument("--skip-restart", action="store_true")
     parser.add_argument("--quick", action="store_true", help="small sizes, for a smoke run")
-    parser.add_argument("--echo-server", help=argparse.SUPPRESS)
+    parser.add_argument(
+        "--clients",
+        nargs="+",
+        choices=("sync", "aio"),
+        default=["sync", "aio"],
+        help="load generators for the saturated runs (the paced run uses sync)",
+    )
+    parser.add_argument("--echo-server", nargs=2, help=argparse.SUPPRESS)
     args = parser.parse_args()
     if args.echo_server:
-        echo_main(args.echo_server)
+        echo_main(*args.echo_server)
         return
     limit_threads(1, include_torch=False)
     if args.quick:
@@ -342,38 +580,32 @@ def main() -> None:
                 args.episodes,
                 args.stagger,
             )
-            echo, address = start_echo()
-            try:
-                echo_result = run_load(address, *shape)
-            finally:
-                echo.send_signal(signal.SIGTERM)
-                echo.wait(30)
+            scenarios = [(client, 0.0) for client in args.clients]
+            scenarios += [("sync", rate) for rate in args.rates if rate > 0]
+            echoes: dict[str, list[dict]] = {}
+            for flavour in ("sync", "aio"):
+                echo, address = start_echo(flavour)
+                try:
+                    echoes[flavour] = [
+                        run_load(client, address, echo.pid, *shape, rate)
+                        for client, rate in scenarios
+                    ]
+                finally:
+                    echo.send_signal(signal.SIGTERM)
+                    echo.wait(30)
             db = Path(folder) / "load.db"
             server, address = start_server(
                 serve_command(db, "--refit-workers", str(args.refit_workers))
             )
             try:
                 setup_classroom(address, args.students, args.algorithm)
-                result = run_load(address, *shape)
+                results = [
+                    run_load(client, address, server.pid, *shape, rate)
+                    for client, rate in scenarios
+                ]
             finally:
                 stop_server(server)
-            print(
-                f"\nload: {args.students} streaming students ({args.algorithm}), "
-                f"{args.episodes} timed episodes each after {args.warmup}+ warm-up "
-                f"(staggered over {args.stagger}), refit workers {args.refit_workers}, "
-                f"{args.client_processes} client processes"
-            )
-            header = f"{'server':<16}{'reports/s':>11}{'p50 ms':>9}{'p99 ms':>9}{'max ms':>9}"
-            print(header + f"{'refits':>8}{'refit p50 ms':>14}")
-            for name, r in (("teacher service", result), ("grpcio echo", echo_result)):
-                print(
-                    f"{name:<16}{r['rate']:>11.0f}{r['p50_ms']:>9.2f}{r['p99_ms']:>9.2f}"
-                    f"{r['max_ms']:>9.2f}{r['refits']:>8}{r['refit_p50_ms']:>14.1f}"
-                )
-            print(
-                f"ratio teacher/echo throughput: {result['rate'] / echo_result['rate']:.2f} "
-                "(p50/p99/max exclude the reports that triggered a refit)"
-            )
+            print_load(args, scenarios, results, echoes)
         if not args.skip_restart:
             db = Path(folder) / "restart.db"
             build_s = build_restart_db(

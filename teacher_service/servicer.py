@@ -23,7 +23,6 @@ from typing import Any, TypeVar
 
 from teacher_service import convert
 from teacher_service.api import teacher_pb2 as pb
-from teacher_service.errors import StoreError
 from teacher_service.models import CurriculumView, IssuedTask, ReportAck
 from teacher_service.registry import Busy, Registry
 from teacher_service.store import Ticket
@@ -141,6 +140,7 @@ class EpisodeServicer:
         self.registry = registry
         self.executor = executor
         self.stopping = stopping
+        self._wakeups = _Wakeups()
 
     async def in_thread(self, function: Callable[..., T], *args: Any) -> T:
         loop = asyncio.get_running_loop()
@@ -151,13 +151,11 @@ class EpisodeServicer:
         if not ticket.done:
             loop = asyncio.get_running_loop()
             done = loop.create_future()
-            ticket.add_done_callback(partial(_wake, loop, done))
-            timeout = self.registry.limits.commit_timeout_s
-            try:
-                await asyncio.wait_for(done, timeout)
-            except TimeoutError:
-                error = StoreError(f"the store did not commit within {timeout} s")
-                self.registry.check_committed_error(error)
+            ticket.add_done_callback(partial(self._wakeups.add, done))
+            # No timeout here (a timer per report costs more than the report): a commit
+            # that fails finishes its ticket with the error, and the client's deadline
+            # bounds the rest.
+            await done
         self.registry.check_committed(ticket)
 
     async def sample(self, classroom_id: str, student_id: str) -> IssuedTask:
@@ -280,14 +278,31 @@ class EpisodeServicer:
             cancel()
 
 
-def _wake(loop: asyncio.AbstractEventLoop, done: asyncio.Future[None]) -> None:
-    """Called in the committing thread: resolve ``done`` on its loop."""
-    try:
-        loop.call_soon_threadsafe(_resolve, done)
-    except RuntimeError:  # the loop is closed: the server has stopped
-        pass
+class _Wakeups:
+    """Resolve futures of the event loop from the committing thread, one wake-up per batch.
 
+    A group commit finishes many tickets at once; instead of one ``call_soon_threadsafe``
+    (a self-pipe write and a loop wake-up) per ticket, the first ticket of a batch
+    schedules one drain that resolves every future queued by then.
+    """
 
-def _resolve(done: asyncio.Future[None]) -> None:
-    if not done.done():  # the call may have been cancelled meanwhile
-        done.set_result(None)
+    def __init__(self) -> None:
+        self._lock = threading.Lock()
+        self._ready: list[asyncio.Future[None]] = []
+
+    def add(self, done: asyncio.Future[None]) -> None:
+        with self._lock:
+            self._ready.append(done)
+            if len(self._ready) > 1:
+                return  # a drain is already scheduled
+        try:
+            done.get_loop().call_soon_threadsafe(self._drain)
+        except RuntimeError:  # the loop is closed: the server has stopped
+            pass
+
+    def _drain(self) -> None:
+        with self._lock:
+            ready, self._ready = self._ready, []
+        for done in ready:
+            if not done.done():  # the call may have been cancelled meanwhile
+                done.set_result(None)

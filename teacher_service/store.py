@@ -127,7 +127,7 @@ class Ticket:
         self.done = False
         self.waiting = False
         self._promoted = False
-        self._event = threading.Event()
+        self._event: threading.Event | None = None  # made by the first waiting thread
         self._callbacks: list[Callable[[], None]] = []
 
     def wait(self, timeout: float | None = None) -> None:
@@ -137,6 +137,8 @@ class Ticket:
             with store._lock:
                 if self.done:
                     break
+                if self._event is None:
+                    self._event = threading.Event()
                 if store._committing and not self._promoted:
                     self.waiting = True
                     lead = False
@@ -145,11 +147,12 @@ class Ticket:
                     self._promoted = False
                     self._event.clear()
                     lead = True
+                event = self._event
             if lead:
                 store._lead()
                 continue
             remaining = None if deadline is None else max(0.0, deadline - time.monotonic())
-            if not self._event.wait(remaining):
+            if not event.wait(remaining):
                 raise StoreError(f"the store did not commit within {timeout} s")
         self.raise_error()
 
@@ -174,7 +177,9 @@ class Ticket:
             self.error = error
             self.done = True
             callbacks, self._callbacks = self._callbacks, []
-        self._event.set()
+            event = self._event
+        if event is not None:
+            event.set()
         for callback in callbacks:
             callback()
 
@@ -230,7 +235,10 @@ class Store:
                 if self._closed:
                     return  # close() commits whatever is left
                 self._committing = True
-            self._lead()
+            try:
+                self._lead()
+            except Exception:  # already reported to the batch's callers; keep committing
+                continue
 
     def _check_schema(self) -> None:
         row = self._conn.execute("SELECT value FROM meta WHERE key='schema_version'").fetchone()
@@ -271,6 +279,11 @@ class Store:
             del self._pending[: self.max_batch]
         try:
             self._commit(batch)
+        except BaseException as error:  # not an SQLite error: fail the batch, not hang it
+            for ticket in batch:
+                if not ticket.done:
+                    ticket._finish(error)
+            raise
         finally:
             with self._lock:
                 # Hand the lead to a thread already waiting on a pending write, if any;
@@ -278,6 +291,7 @@ class Store:
                 successor = next((t for t in self._pending if t.waiting), None)
                 if successor is not None:
                     successor._promoted = True
+                    assert successor._event is not None  # made before it set waiting
                     successor._event.set()
                 else:
                     self._committing = False

@@ -12,6 +12,7 @@ from __future__ import annotations
 import math
 from collections.abc import Sequence
 from dataclasses import dataclass
+from functools import cached_property
 
 import numpy as np
 
@@ -85,7 +86,12 @@ class TaskSpace:
         return self.low + unit_task * self.width
 
     def validate_task(self, task: object) -> np.ndarray:
-        """Return ``task`` as a float64 vector inside the box, or raise ``ValueError``."""
+        """Return ``task`` as a float64 vector inside the box, or raise ``ValueError``.
+
+        Runs on every report the service receives, so the per-dimension checks use
+        Python floats: for a handful of dimensions that is several times cheaper than
+        numpy's per-call overhead.
+        """
         try:
             arr = np.asarray(task, dtype=np.float64)
         except (TypeError, ValueError) as error:
@@ -94,15 +100,23 @@ class TaskSpace:
             raise ValueError(
                 f"task must have {self.dim} dimensions (shape ({self.dim},)), got shape {arr.shape}"
             )
-        if not np.all(np.isfinite(arr)):
-            raise ValueError(f"task must be finite, got {arr.tolist()}")
-        slack = _BOX_TOLERANCE * self.width
-        if np.any(arr < self.low - slack) or np.any(arr > self.high + slack):
-            raise ValueError(
-                f"task {arr.tolist()} is outside the task space "
-                f"[{self.low.tolist()}, {self.high.tolist()}]"
-            )
-        return np.clip(arr, self.low, self.high)
+        values = arr.tolist()
+        clipped = []
+        for value, low, high, slack in zip(values, *self._bounds, strict=True):
+            if not math.isfinite(value):
+                raise ValueError(f"task must be finite, got {values}")
+            if value < low - slack or value > high + slack:
+                raise ValueError(
+                    f"task {values} is outside the task space "
+                    f"[{self.low.tolist()}, {self.high.tolist()}]"
+                )
+            clipped.append(low if value < low else high if value > high else value)
+        return np.array(clipped, dtype=np.float64)
+
+    @cached_property
+    def _bounds(self) -> tuple[list[float], list[float], list[float]]:
+        """low, high and the round-off slack per dimension, as Python floats."""
+        return self.low.tolist(), self.high.tolist(), (_BOX_TOLERANCE * self.width).tolist()
 
     def to_dict(self) -> dict[str, list[float]]:
         return {"low": self.low.tolist(), "high": self.high.tolist()}
