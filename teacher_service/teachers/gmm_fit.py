@@ -52,7 +52,9 @@ EM_TOL = 1e-3
 KMEANS_MAX_ITER = 300
 KMEANS_TOL = 1e-4
 # Added to every component's mass so that an empty component divides by a tiny number
-# instead of zero (its mean and covariance then fall back to 0 and reg_covar * I).
+# instead of zero, as in scikit-learn: its weight becomes ~1e-17 and its covariance
+# reg_covar * I. Its mean falls to 0 of the centred data, i.e. the window's mean (where
+# scikit-learn's falls to the origin); either way it explains no point and stays empty.
 _MASS_FLOOR = 10 * np.finfo(np.float64).eps
 # Covariances that fail to factorise get their diagonal raised by reg_covar * 10**j,
 # j = 1.._MAX_JITTER_STEPS, before the last resort (see _factorise).
@@ -180,20 +182,17 @@ class BatchedFit:
 
 @dataclass(frozen=True)
 class _Layout:
-    """Where each model's components live in the stacked and padded layouts."""
+    """Where each model's components live in the stacked layout."""
 
     ks: np.ndarray  # (M,) components per model
     starts: np.ndarray  # (M,) first stacked index of each model
     model_of: np.ndarray  # (C,) model of each stacked component
-    padded_index: np.ndarray  # (C,) flat index of each component in the (M, k_max) layout
 
     @classmethod
     def of(cls, ks: Sequence[int] | np.ndarray) -> _Layout:
         counts = np.asarray(ks, dtype=np.int64)
         starts = np.concatenate([[0], np.cumsum(counts)[:-1]])
-        model_of = np.repeat(np.arange(counts.size), counts)
-        rank = np.arange(model_of.size) - starts[model_of]
-        return cls(counts, starts, model_of, model_of * int(counts.max()) + rank)
+        return cls(counts, starts, np.repeat(np.arange(counts.size), counts))
 
     def components_of(self, models: np.ndarray) -> np.ndarray:
         """Stacked indices of the components of ``models`` (kept in model order)."""
@@ -218,10 +217,10 @@ def fit_mixtures(
     each k draws from its own stream (``SeedSequence([seed, k])``), so every model is what
     fitting that k alone would give: batching does not couple them.
     """
-    data = _check_window(window, max(components))
     ks = tuple(int(k) for k in components)
     if not ks or min(ks) < 1:
         raise ValueError(f"components must be positive sizes, got {ks}")
+    data = _check_window(window, max(ks))
     if max_iter < 0:
         raise ValueError(f"max_iter must be >= 0 (0: the k-means initialisation), got {max_iter}")
     layout = _Layout.of(ks)
