@@ -10,6 +10,7 @@ AGAIN's composite mixture (AGAIN Sec. 3), so it lives here once.
 
 from __future__ import annotations
 
+import bisect
 from collections.abc import Sequence
 from dataclasses import dataclass, field
 from typing import Any
@@ -39,6 +40,7 @@ class ALPMixture:
     sources: tuple[str, ...] = ()
     _task_cholesky: np.ndarray = field(init=False, repr=False)
     _pick_cdf: np.ndarray = field(init=False, repr=False)
+    _pick_cdf_list: list[float] = field(init=False, repr=False)
 
     def __post_init__(self) -> None:
         weights = np.asarray(self.weights, dtype=np.float64).reshape(-1)
@@ -74,6 +76,7 @@ class ALPMixture:
         lp = np.clip(means[:, -1], 0.0, None)
         probabilities = lp / lp.sum() if lp.sum() > 0 else np.full(k, 1.0 / k)
         object.__setattr__(self, "_pick_cdf", np.cumsum(probabilities))
+        object.__setattr__(self, "_pick_cdf_list", self._pick_cdf.tolist())
 
     @property
     def size(self) -> int:
@@ -90,8 +93,9 @@ class ALPMixture:
 
     def pick(self, rng: np.random.Generator) -> int:
         """Index of a Gaussian chosen proportionally to its ALP."""
-        index = int(np.searchsorted(self._pick_cdf, rng.random() * self._pick_cdf[-1], "right"))
-        return min(index, self.size - 1)
+        cdf = self._pick_cdf_list
+        # bisect_right on a list: the same index as np.searchsorted(..., "right"), cheaper.
+        return min(bisect.bisect_right(cdf, rng.random() * cdf[-1]), len(cdf) - 1)
 
     def sample_task(self, rng: np.random.Generator, space: TaskSpace) -> tuple[np.ndarray, int]:
         """Draw a task from an ALP-proportionally chosen Gaussian; return it and the index."""

@@ -57,9 +57,11 @@ class TaskSpace:
     def dim(self) -> int:
         return int(self.low.size)
 
-    @property
+    @cached_property
     def width(self) -> np.ndarray:
-        return self.high - self.low
+        width = self.high - self.low
+        width.setflags(write=False)
+        return width
 
     def same_as(
         self, low: Sequence[float] | np.ndarray, high: Sequence[float] | np.ndarray
@@ -73,10 +75,13 @@ class TaskSpace:
         )
 
     def uniform(self, rng: np.random.Generator) -> np.ndarray:
-        return rng.uniform(self.low, self.high)
+        # Bit-identical to rng.uniform(low, high) (both compute low + width * U[0, 1)
+        # from the same doubles), without its broadcasting overhead (~7x slower).
+        return self.low + self.width * rng.random(self.dim)
 
     def clip(self, task: np.ndarray) -> np.ndarray:
-        return np.clip(task, self.low, self.high)
+        # np.clip's Python wrapper costs more than the clipping of a few numbers.
+        return np.minimum(np.maximum(task, self.low), self.high)
 
     def normalise(self, task: np.ndarray) -> np.ndarray:
         """Map the box onto [0, 1]^d."""
