@@ -65,6 +65,13 @@ def register(subparsers: Any) -> None:
     parser.add_argument(
         "--num-cpus", type=int, help="CPUs of the local Ray (default: all of this machine)"
     )
+    parser.add_argument(
+        "--refit-workers",
+        type=int,
+        default=0,
+        help="embedded teacher server: ALP-GMM refits in this many worker processes "
+        "(default 0: in the server process; see `classroom serve --refit-workers`)",
+    )
     parser.add_argument("--seeds", type=int, help="override: run only the first N seeds")
     parser.add_argument(
         "--dry-run", action="store_true", help="print the run graph and the estimate, run nothing"
@@ -131,6 +138,7 @@ def run(args: argparse.Namespace) -> int:
                 teacher=args.teacher,
                 teacher_token=token,
                 num_cpus=args.num_cpus,
+                refit_workers=args.refit_workers,
             ),
         )
     except KeyboardInterrupt:

@@ -61,6 +61,8 @@ class RunOptions:
     teacher_host: str | None = None
     """Interface of an embedded teacher server: default loopback for a local Ray, all
     interfaces (advertised as this node's IP) when joining a cluster."""
+    refit_workers: int = 0
+    """Embedded teacher server: processes for ALP-GMM refits (0: in the server process)."""
 
 
 @dataclass
@@ -114,8 +116,13 @@ class _Teacher:
             from teacher_service.server import create_server
 
             host = options.teacher_host or ("0.0.0.0" if options.ray_address else "127.0.0.1")
+            if options.refit_workers < 0:
+                raise ValueError(f"--refit-workers must be >= 0, got {options.refit_workers}")
             self.server, port = create_server(
-                f"{host}:0", db=str(options.out / "teacher.sqlite"), token=options.teacher_token
+                f"{host}:0",
+                db=str(options.out / "teacher.sqlite"),
+                token=options.teacher_token,
+                refit_workers=options.refit_workers,
             )
             self.server.start()
             advertised = host

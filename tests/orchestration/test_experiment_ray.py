@@ -103,6 +103,13 @@ def test_a_different_experiment_is_refused_in_the_same_folder(tmp_path):
         _run(dataclasses.replace(spec, budget=60), tmp_path)
 
 
+def test_refits_in_worker_processes_give_the_same_results(tmp_path, reference):
+    """`classroom run --refit-workers 1`: the embedded server fits GMMs elsewhere."""
+    outcome = _run(KILL_SPEC, tmp_path, refit_workers=1)
+    assert outcome.ok, outcome.failed
+    assert outcome.summary == reference.summary
+
+
 def _wait_for_rows(run_dir: Path, rows: int, timeout: float = 120.0) -> None:
     deadline = time.monotonic() + timeout
     while time.monotonic() < deadline:
