@@ -444,7 +444,7 @@ def build_restart_db(path: Path, students: int, episodes: int, distinct: int) ->
                 (key, CLASSROOM, f"s{i:03d}", spec),
             )
             conn.execute(
-                "INSERT INTO events SELECT ?, seq, kind, task_n, task, reward, next_n "
+                "INSERT INTO events SELECT ?, seq, kind, task_n, task, reward, next_n, request_id "
                 "FROM events WHERE student_key = ?",
                 (key, source_key),
             )

@@ -20,6 +20,7 @@ from __future__ import annotations
 
 import queue
 import time
+import uuid
 from collections.abc import Callable, Iterator, Sequence
 from pathlib import Path
 from typing import Any, TypeVar
@@ -200,7 +201,10 @@ class TeacherClient:
     # -- tasks and episodes ------------------------------------------------------------
 
     def sample_task(self, classroom_id: str, student_id: str) -> IssuedTask:
-        request = pb.SampleTaskRequest(classroom_id=classroom_id, student_id=student_id)
+        """A new task; retries of this call (same request id) get the same task back."""
+        request = pb.SampleTaskRequest(
+            classroom_id=classroom_id, student_id=student_id, request_id=uuid.uuid4().hex
+        )
         return convert.task_from_proto(self._call(self._stub.SampleTask, request))
 
     def report_episode(

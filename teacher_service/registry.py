@@ -120,6 +120,8 @@ class _Student:
         self.next_n = 0
         self.outstanding: dict[int, np.ndarray] = {}
         self.answers: OrderedDict[int, int] = OrderedDict()
+        self.requests: OrderedDict[str, IssuedTask] = OrderedDict()
+        """The task issued for each recent SampleTask ``request_id`` (retries get it again)."""
         self.recent: deque[tuple[np.ndarray, float]] = deque(maxlen=recent_kept)
         self.version = 0
         self.since_snapshot = 0
@@ -128,15 +130,21 @@ class _Student:
 
     # -- mutations (lock held); each returns the store ops it implies --------------
 
-    def issue(self) -> tuple[IssuedTask, Op]:
+    def issue(self, request_id: str = "") -> tuple[IssuedTask, Op]:
         task = self.teacher.sample_task()
         n = self.next_n
         self.next_n += 1
         self.seq += 1
         self.outstanding[n] = task
-        return IssuedTask(task_id(self.key, n), task.copy()), Store.op_issue(
-            self.key, self.seq, n, task
-        )
+        issued = IssuedTask(task_id(self.key, n), task.copy())
+        if request_id:
+            self.remember_request(request_id, issued)
+        return issued, Store.op_issue(self.key, self.seq, n, task, request_id)
+
+    def remember_request(self, request_id: str, issued: IssuedTask) -> None:
+        self.requests[request_id] = issued
+        if len(self.requests) > _ANSWERS_KEPT:
+            self.requests.popitem(last=False)
 
     def apply_report(self, n: int, reward: float, next_n: int | None) -> tuple[bool, Op]:
         task = self.outstanding[n]
@@ -295,6 +303,10 @@ class Registry:
         for event in last[-_ANSWERS_KEPT:]:
             if event.next_n is not None:
                 student.remember_answer(event.task_n, event.next_n)
+        for request_id, event in self.store.last_requests(row.key, _ANSWERS_KEPT):
+            student.remember_request(
+                request_id, IssuedTask(task_id(row.key, event.task_n), event.task)
+            )
         student.recent.clear()
         for event in last[-self.limits.recent_kept :]:
             assert event.reward is not None
@@ -450,24 +462,33 @@ class Registry:
 
     # -- tasks and episodes ------------------------------------------------------------
 
-    def sample_task(self, classroom_id: str, student_id: str) -> IssuedTask:
-        task, ticket = self.sample_task_nowait(classroom_id, student_id)
+    def sample_task(self, classroom_id: str, student_id: str, request_id: str = "") -> IssuedTask:
+        task, ticket = self.sample_task_nowait(classroom_id, student_id, request_id=request_id)
         self._wait(ticket)
         return task
 
     def sample_task_nowait(
-        self, classroom_id: str, student_id: str, blocking: bool = True
+        self, classroom_id: str, student_id: str, blocking: bool = True, request_id: str = ""
     ) -> tuple[IssuedTask, Ticket]:
         """Issue a task; acknowledge it only once the returned ticket is committed.
 
-        With ``blocking=False``, raise :class:`Busy` rather than wait for the student.
+        A ``request_id`` seen among the student's last 1,024 gets the task issued for it
+        then (a retry), not a new one. With ``blocking=False``, raise :class:`Busy`
+        rather than wait for the student.
         """
         self._check_usable()
+        if request_id:
+            check_id("request", request_id)
         student = self._student(classroom_id, student_id)
         with _locked(student, blocking):
             self._check_alive(student)
+            earlier = student.requests.get(request_id) if request_id else None
+            if earlier is not None:
+                # Acknowledge once the original issue is durable (a barrier behind it).
+                again = IssuedTask(earlier.task_id, earlier.values.copy())
+                return again, self.store.submit([])
             self._check_room(student)
-            task, op = student.issue()
+            task, op = student.issue(request_id)
             ticket = self._submit(student, [op])
         return task, ticket
 

@@ -89,35 +89,6 @@ class TeacherServicer:
         info = self.registry.get_student(request.classroom_id, request.student_id)
         return convert.student_to_proto(info)
 
-    # -- tasks and episodes ------------------------------------------------------------
-
-    def SampleTask(self, request: pb.SampleTaskRequest, context: Any) -> pb.Task:
-        task = self.registry.sample_task(request.classroom_id, request.student_id)
-        return convert.task_to_proto(task)
-
-    def ReportEpisode(
-        self, request: pb.ReportEpisodeRequest, context: Any
-    ) -> pb.ReportEpisodeResponse:
-        if not request.HasField("result"):
-            raise ValueError("ReportEpisode needs a result (task_id and reward)")
-        result = request.result
-        ack = self.registry.report_episode(
-            request.classroom_id,
-            request.student_id,
-            result.task_id,
-            result.reward,
-            task=list(result.task) or None,
-            next_task=request.next_task,
-        )
-        response = pb.ReportEpisodeResponse(
-            duplicate=ack.duplicate,
-            episodes=ack.episodes,
-            curriculum_changed=ack.curriculum_changed,
-        )
-        if ack.next is not None:
-            response.next.CopyFrom(convert.task_to_proto(ack.next))
-        return response
-
     # -- curriculum --------------------------------------------------------------------
 
     def GetCurriculumState(
@@ -158,11 +129,12 @@ class EpisodeServicer:
             await done
         self.registry.check_committed(ticket)
 
-    async def sample(self, classroom_id: str, student_id: str) -> IssuedTask:
+    async def sample(self, classroom_id: str, student_id: str, request_id: str = "") -> IssuedTask:
+        args = (classroom_id, student_id)
         try:
-            task, ticket = self.registry.sample_task_nowait(classroom_id, student_id, False)
+            task, ticket = self.registry.sample_task_nowait(*args, False, request_id)
         except Busy:
-            return await self.in_thread(self.registry.sample_task, classroom_id, student_id)
+            return await self.in_thread(self.registry.sample_task, *args, request_id)
         await self.committed(ticket)
         return task
 
@@ -187,7 +159,7 @@ class EpisodeServicer:
     # -- the RPCs ------------------------------------------------------------------------
 
     async def SampleTask(self, request: pb.SampleTaskRequest, context: Any) -> pb.Task:
-        task = await self.sample(request.classroom_id, request.student_id)
+        task = await self.sample(request.classroom_id, request.student_id, request.request_id)
         return convert.task_to_proto(task)
 
     async def ReportEpisode(

@@ -1,22 +1,23 @@
 """Durability of the teacher service: one SQLite file, an event log and snapshots.
 
-What is stored (schema version 1):
+What is stored (schema version 2):
 
 - ``classrooms``: id and spec (JSON: names, low, high, reward_range).
 - ``students``: a never-reused integer key, ids, the teacher spec and the prior it was
   built with (JSON), so that a restart rebuilds exactly the same teacher.
 - ``events``: per student, an ordered log (``seq`` = 1, 2, ...) of *issue* events (task
-  number, task values) and *report* events (task number, task, return, and the number of
-  the task issued in the same step). ``sample_task`` advances the teacher's RNG, so a
-  restart must re-issue in order: replay calls ``sample_task`` for each issue (and checks
-  it reproduces the logged task) and ``update`` for each report.
+  number, task values, and the client's ``request_id`` if it gave one) and *report*
+  events (task number, task, return, and the number of the task issued in the same
+  step). ``sample_task`` advances the teacher's RNG, so a restart must re-issue in order:
+  replay calls ``sample_task`` for each issue (and checks it reproduces the logged task)
+  and ``update`` for each report.
 - ``snapshots``: the latest ``encode_state`` of each student's teacher (plus its
   outstanding tasks), with the ``seq`` it covers. The registry writes one right after
   every refit or curriculum advance, in the same transaction as the report that caused
   it, so replay never re-runs a refit; and one every ``snapshot_every`` events.
 
-Writes are *group-committed*: whichever waiting request thread holds the lead takes every
-pending write, runs them in one transaction (should one write fail, the batch is rolled
+Writes are *group-committed*: whichever waiting request thread (or the committer thread
+of the asyncio server) holds the lead takes every pending write, runs them in one transaction (should one write fail, the batch is rolled
 back and re-run one transaction per write, so that a bad write fails alone) and only
 then wakes their callers. A caller acknowledges nothing before :meth:`Ticket.wait`
 returns.
@@ -52,7 +53,8 @@ __all__ = [
     "Ticket",
 ]
 
-SCHEMA_VERSION = 1
+SCHEMA_VERSION = 2
+"""1: the first layout; 2: adds ``events.request_id`` (migrated in place on open)."""
 ISSUE = 0
 REPORT = 1
 SYNC_MODES = ("normal", "full")
@@ -79,6 +81,7 @@ CREATE TABLE IF NOT EXISTS events (
     task BLOB NOT NULL,
     reward REAL,
     next_n INTEGER,
+    request_id TEXT,
     PRIMARY KEY (student_key, seq)
 ) WITHOUT ROWID;
 CREATE TABLE IF NOT EXISTS snapshots (
@@ -246,6 +249,15 @@ class Store:
             self._conn.execute(
                 "INSERT INTO meta VALUES ('schema_version', ?)", (str(SCHEMA_VERSION),)
             )
+        elif int(row[0]) == 1:
+            # Version 2 only adds a nullable column: old rows read as "no request id".
+            with self._conn:
+                self._conn.execute("BEGIN IMMEDIATE")
+                self._conn.execute("ALTER TABLE events ADD COLUMN request_id TEXT")
+                self._conn.execute(
+                    "UPDATE meta SET value = ? WHERE key = 'schema_version'",
+                    (str(SCHEMA_VERSION),),
+                )
         elif int(row[0]) != SCHEMA_VERSION:
             raise StoreError(
                 f"database {self.path!r} has schema version {row[0]}, "
@@ -385,10 +397,12 @@ class Store:
         ]
 
     @staticmethod
-    def op_issue(key: int, seq: int, task_n: int, task: np.ndarray) -> Op:
+    def op_issue(
+        key: int, seq: int, task_n: int, task: np.ndarray, request_id: str | None = None
+    ) -> Op:
         return (
-            "INSERT INTO events VALUES (?, ?, ?, ?, ?, NULL, NULL)",
-            (key, seq, ISSUE, task_n, task.astype(np.float64).tobytes()),
+            "INSERT INTO events VALUES (?, ?, ?, ?, ?, NULL, NULL, ?)",
+            (key, seq, ISSUE, task_n, task.astype(np.float64).tobytes(), request_id or None),
         )
 
     @staticmethod
@@ -396,7 +410,7 @@ class Store:
         key: int, seq: int, task_n: int, task: np.ndarray, reward: float, next_n: int | None
     ) -> Op:
         return (
-            "INSERT INTO events VALUES (?, ?, ?, ?, ?, ?, ?)",
+            "INSERT INTO events VALUES (?, ?, ?, ?, ?, ?, ?, NULL)",
             (key, seq, REPORT, task_n, task.astype(np.float64).tobytes(), reward, next_n),
         )
 
@@ -448,6 +462,17 @@ class Store:
             (key, REPORT, limit),
         ).fetchall()
         return [_event(row) for row in reversed(rows)]
+
+    def last_requests(self, key: int, limit: int) -> list[tuple[str, EventRow]]:
+        """The ``limit`` latest issue events of a student that carry a request id, oldest
+        first, with that id."""
+        rows = self._conn.execute(
+            "SELECT seq, kind, task_n, task, reward, next_n, request_id FROM events "
+            "WHERE student_key = ? AND kind = ? AND request_id IS NOT NULL "
+            "ORDER BY seq DESC LIMIT ?",
+            (key, ISSUE, limit),
+        ).fetchall()
+        return [(str(row[-1]), _event(row[:-1])) for row in reversed(rows)]
 
     def last_seq(self, key: int) -> int:
         row = self._conn.execute(

@@ -604,17 +604,24 @@ class SampleTaskRequest(_message.Message):
 
     CLASSROOM_ID_FIELD_NUMBER: _builtins.int
     STUDENT_ID_FIELD_NUMBER: _builtins.int
+    REQUEST_ID_FIELD_NUMBER: _builtins.int
     classroom_id: _builtins.str
     student_id: _builtins.str
+    request_id: _builtins.str
+    """Optional, chosen by the client (e.g. a UUID) and kept across its retries: a request
+    repeating a recent request_id of the same student gets the task issued to the first
+    one instead of a new task (so a retried call leaves no extra task outstanding).
+    """
     def __init__(
         self,
         *,
         classroom_id: _builtins.str = ...,
         student_id: _builtins.str = ...,
+        request_id: _builtins.str = ...,
     ) -> None: ...
     _HasFieldArgType: _TypeAlias = _Never  # noqa: Y015
     def HasField(self, field_name: _HasFieldArgType) -> _builtins.bool: ...
-    _ClearFieldArgType: _TypeAlias = _typing.Literal["classroom_id", b"classroom_id", "student_id", b"student_id"]  # noqa: Y015
+    _ClearFieldArgType: _TypeAlias = _typing.Literal["classroom_id", b"classroom_id", "request_id", b"request_id", "student_id", b"student_id"]  # noqa: Y015
     def ClearField(self, field_name: _ClearFieldArgType) -> None: ...
     def WhichOneof(self, oneof_group: _Never) -> None: ...
 

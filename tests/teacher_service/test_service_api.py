@@ -11,6 +11,7 @@ import pytest
 from grpc_health.v1 import health_pb2, health_pb2_grpc
 from grpc_reflection.v1alpha import reflection_pb2, reflection_pb2_grpc
 
+from teacher_service.api import teacher_pb2 as pb
 from teacher_service.client import TeacherClient
 from teacher_service.server import TeacherServer
 from teacher_service.teachers import make_teacher
@@ -78,6 +79,21 @@ def test_unary_reports_are_idempotent(service: tuple[TeacherServer, TeacherClien
     assert not first.duplicate and retry.duplicate and retry.episodes == 1
     assert first.next is not None and retry.next is not None
     assert retry.next.task_id == first.next.task_id
+
+
+def test_a_repeated_sample_task_request_gets_the_same_task(
+    service: tuple[TeacherServer, TeacherClient],
+) -> None:
+    """What TeacherClient's retries rely on: the same request_id, the same task."""
+    _, client = service
+    client.add_student("room", "r", "alp-gmm", seed=3)
+    request = pb.SampleTaskRequest(classroom_id="room", student_id="r", request_id="a1b2")
+    first = client._stub.SampleTask(request, timeout=10)
+    again = client._stub.SampleTask(request, timeout=10)
+    assert again.task_id == first.task_id and list(again.values) == list(first.values)
+    fresh = client.sample_task("room", "r")  # a new request id
+    assert fresh.task_id != first.task_id
+    assert client.get_student("room", "r").outstanding_tasks == 2
 
 
 def test_priors_from_a_student_and_uploaded(service: tuple[TeacherServer, TeacherClient]) -> None:

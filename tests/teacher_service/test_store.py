@@ -236,3 +236,57 @@ def test_fast_change_marker_agrees_with_curriculum_state(
         assert fast_changed == (slow() != before_slow)
         changes += fast_changed
     assert changes > 0 or spec.algorithm == "random"
+
+
+def test_a_retried_sample_task_gets_the_same_task_even_after_a_restart(tmp_path: Path) -> None:
+    db = str(tmp_path / "teacher.db")
+    registry = Registry(Store(db))
+    registry.create_classroom(SPEC)
+    registry.add_student("room", "s", TeacherSpec("random", 7))
+    first = registry.sample_task("room", "s", request_id="req-1")
+    retry = registry.sample_task("room", "s", request_id="req-1")
+    other = registry.sample_task("room", "s", request_id="req-2")
+    plain = registry.sample_task("room", "s")  # no request id: always a new task
+    assert retry.task_id == first.task_id and np.array_equal(retry.values, first.values)
+    assert len({first.task_id, other.task_id, plain.task_id}) == 3
+    assert registry.get_student("room", "s").outstanding_tasks == 3
+    registry.report_episode("room", "s", first.task_id, 1.0)
+    registry.close()
+
+    reloaded = Registry(Store(db))
+    late = reloaded.sample_task("room", "s", request_id="req-1")  # answered before the stop
+    assert late.task_id == first.task_id and np.array_equal(late.values, first.values)
+    assert reloaded.get_student("room", "s").outstanding_tasks == 2  # nothing new was issued
+    with pytest.raises(ValueError, match="request id"):
+        reloaded.sample_task("room", "s", request_id="bad id with spaces")
+    reloaded.close()
+
+
+def test_a_schema_1_database_is_migrated_and_keeps_its_students(tmp_path: Path) -> None:
+    db = str(tmp_path / "old.db")
+    registry = Registry(Store(db))
+    registry.create_classroom(SPEC)
+    registry.add_student("room", "s", TeacherSpec("alp-gmm", 1, FAST_ALP_GMM))
+    task = registry.sample_task("room", "s")
+    for _ in range(30):
+        ack = registry.report_episode("room", "s", task.task_id, reward_of(task.values), None, True)
+        assert ack.next is not None
+        task = ack.next
+    expected = registry.sample_task("room", "s")
+    registry.close()
+    # Rewrite the file as the first schema had it: no request_id column, version 1.
+    with sqlite3.connect(db) as conn:
+        conn.execute("ALTER TABLE events DROP COLUMN request_id")
+        conn.execute("UPDATE meta SET value = '1' WHERE key = 'schema_version'")
+        events = conn.execute("SELECT COUNT(*) FROM events").fetchone()[0]
+        conn.execute(
+            "DELETE FROM events WHERE seq = (SELECT MAX(seq) FROM events)"
+        )  # forget the last issue, so that it is issued again after the migration
+    migrated = Registry(Store(db))
+    assert migrated.sample_task("room", "s").task_id == expected.task_id
+    migrated.close()
+    with sqlite3.connect(db) as conn:
+        assert conn.execute("SELECT value FROM meta WHERE key='schema_version'").fetchone() == (
+            "2",
+        )
+        assert conn.execute("SELECT COUNT(*) FROM events").fetchone()[0] == events
