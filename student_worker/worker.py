@@ -110,23 +110,37 @@ class StageResult:
 
 
 def _jsonl_rows(path: Path) -> list[dict[str, Any]]:
-    """The complete rows of a JSONL file; a torn last line (a crash mid-write) is cut off."""
+    """The complete rows of a JSONL file, ignoring a last line without its newline.
+
+    Read-only: the file may belong to a worker that is appending to it right now (a
+    line it is writing looks torn), so a reader must never cut it; only the worker that
+    owns the run repairs its files (:func:`_cut_torn_tail`) before appending.
+    """
     if not path.exists():
         return []
     data = path.read_bytes()
-    end = data.rfind(b"\n") + 1
-    if end < len(data):
-        with path.open("r+b") as f:
-            f.truncate(end)
-        data = data[:end]
+    data = data[: data.rfind(b"\n") + 1]
     return [json.loads(line) for line in data.decode().splitlines() if line.strip()]
 
 
+def _cut_torn_tail(path: Path) -> None:
+    """Truncate a last line left without its newline by a crash mid-write (owner only)."""
+    if not path.exists():
+        return
+    with path.open("r+b") as f:
+        data = f.read()
+        end = data.rfind(b"\n") + 1
+        if end < len(data):
+            f.truncate(end)
+
+
 def read_journal(run_dir: str | Path) -> list[dict[str, Any]]:
+    """A run's episode journal (complete rows); safe to call while the run is live."""
     return _jsonl_rows(Path(run_dir) / JOURNAL)
 
 
 def read_metrics(run_dir: str | Path) -> list[dict[str, Any]]:
+    """A run's evaluations (complete rows); safe to call while the run is live."""
     return _jsonl_rows(Path(run_dir) / METRICS)
 
 
@@ -274,6 +288,10 @@ class _Loop:
         self.state = state
         self.client = client
         self.stream = stream
+        # This worker owns the run now: cut what a crash left half-written, so that the
+        # next row does not continue a torn line.
+        for name in (JOURNAL, METRICS):
+            _cut_torn_tail(worker.run_dir / name)
         self.journal = (worker.run_dir / JOURNAL).open("a")
         self.metrics = (worker.run_dir / METRICS).open("a")
         self.started = time.time()

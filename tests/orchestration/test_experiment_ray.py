@@ -195,11 +195,9 @@ def reference_out(outcome: ExperimentOutcome) -> str:
     return str(outcome.out)
 
 
-# Flaky under heavy load (1 failure in 3 clean CI runs): the resumed journal of random.s00
-# lacked one row in the middle (n=78, task t2.77) while the rows after it were present,
-# so the task sequence shifted. The summary still matched. Kept in the slow tier until
-# the SIGINT/resume journal path is fixed; see the closing note of the first session.
-@pytest.mark.slow
+# This test once lost a journal row in the middle: _wait_for_rows polled read_journal,
+# which then cut a row the worker was still writing. Readers no longer write (see
+# test_worker.py::test_reading_a_live_journal_never_changes_it).
 def test_an_interrupted_classroom_run_resumes_where_it_stopped(tmp_path, reference):
     from orchestration.spec import spec_to_toml
 

@@ -145,3 +145,21 @@ def test_evaluations_are_also_tensorboard_scalars(service, port, tmp_path):
     metrics = read_metrics(tmp_path / "tb")
     assert scores == [(r["used"], pytest.approx(r["score"])) for r in metrics]
     assert [s for s, _ in scores] == [0, 100, 200, 300]
+
+
+def test_reading_a_live_journal_never_changes_it(tmp_path):
+    """Regression: readers used to cut a "torn" last line, which on a live run is a row
+    the worker is still writing; the worker then appended after the cut, and the journal
+    lost a row in the middle (seen once in the SIGINT-resume test)."""
+    run_dir = tmp_path / "live"
+    run_dir.mkdir()
+    path = run_dir / JOURNAL
+    row = json.dumps({"n": 1, "task_id": "t1.0", "task": [0.5, 0.5], "reward": 0.0, "steps": 1})
+    with path.open("ab") as journal:
+        journal.write((row + "\n").encode())
+        journal.write(row[:20].encode())  # half of the next row is out, the rest follows
+        journal.flush()
+        assert [r["n"] for r in read_journal(run_dir)] == [1]
+        assert read_metrics(run_dir) == []
+        journal.write((row[20:] + "\n").encode())
+    assert path.read_text() == row + "\n" + row + "\n"  # both rows, intact
