@@ -53,8 +53,7 @@ KMEANS_MAX_ITER = 300
 KMEANS_TOL = 1e-4
 # Added to every component's mass so that an empty component divides by a tiny number
 # instead of zero, as in scikit-learn: its weight becomes ~1e-17 and its covariance
-# reg_covar * I. Its mean falls to 0 of the centred data, i.e. the window's mean (where
-# scikit-learn's falls to the origin); either way it explains no point and stays empty.
+# reg_covar * I and its mean the origin; it explains no point and stays empty.
 _MASS_FLOOR = 10 * np.finfo(np.float64).eps
 # Covariances that fail to factorise get their diagonal raised by reg_covar * 10**j,
 # j = 1.._MAX_JITTER_STEPS, before the last resort (see _factorise).
@@ -234,7 +233,7 @@ def fit_mixtures(
     features = _features(x)
     resp = np.zeros((layout.model_of.size, n))
     resp[layout.starts[:, None] + labels, np.arange(n)] = 1.0
-    params = _m_step(features, resp, layout, d, reg_covar)
+    params = _m_step(features, resp, layout, -centre, reg_covar)
 
     models = np.arange(len(ks))
     lower_bound = np.full(len(ks), -np.inf)
@@ -249,7 +248,7 @@ def fit_mixtures(
             sub = _Layout.of(layout.ks[active])
             comps = layout.components_of(active)
         log_norm, resp = _e_step(features, params.terms[comps], sub)
-        new = _m_step(features, resp, sub, d, reg_covar)
+        new = _m_step(features, resp, sub, -centre, reg_covar)
         params.update(comps, new)
         bound = log_norm.mean(axis=1)
         converged[active] = np.abs(bound - lower_bound[active]) < tol
@@ -445,12 +444,23 @@ class _Params:
 
 
 def _m_step(
-    features: np.ndarray, resp: np.ndarray, layout: _Layout, d: int, reg_covar: float
+    features: np.ndarray,
+    resp: np.ndarray,
+    layout: _Layout,
+    origin: np.ndarray,
+    reg_covar: float,
 ) -> _Params:
-    """Weights, means and regularised covariances from responsibilities (C, n)."""
+    """Weights, means and regularised covariances from responsibilities (C, n).
+
+    ``origin`` is the original coordinates' origin in the centred ones (minus the centre).
+    """
+    d = origin.size
     moments = resp @ features  # (C, d^2 + d + 1): sum r x x^T, sum r x, sum r
     mass = moments[:, -1] + _MASS_FLOOR
-    means = moments[:, d * d : d * d + d] / mass[:, None]
+    # scikit-learn's mean, sum(r x) / (sum(r) + floor), in the original coordinates:
+    # the floor pulls an empty component to the origin, whose ALP of 0 keeps it from
+    # ever being picked for sampling (see _MASS_FLOOR).
+    means = (moments[:, d * d : d * d + d] - _MASS_FLOOR * origin) / mass[:, None]
     second = moments[:, : d * d].reshape(-1, d, d) / mass[:, None, None]
     covariances = second - means[:, :, None] * means[:, None, :]
     covariances[:, np.arange(d), np.arange(d)] += reg_covar
