@@ -83,8 +83,10 @@ class TeacherServer:
         health_servicer: Any,
         executor: futures.ThreadPoolExecutor,
         stopping: threading.Event,
+        episodes: EpisodeServicer,
     ) -> None:
         self._loop = loop
+        self._episodes = episodes
         self.grpc_server = grpc_server
         self.registry = registry
         self.health = health_servicer
@@ -96,6 +98,9 @@ class TeacherServer:
         self._loop.call(self.grpc_server.start())
         self._loop.call(self._set_health(health_pb2.HealthCheckResponse.SERVING))
 
+    async def _end_idle_streams(self) -> None:
+        self._episodes.end_idle_streams()
+
     async def _set_health(self, status: Any) -> None:
         for name in ("", SERVICE_NAME):
             await self.health.set(name, status)
@@ -105,7 +110,8 @@ class TeacherServer:
         if self._stopped.is_set():
             return
         self._loop.call(self._set_health(health_pb2.HealthCheckResponse.NOT_SERVING))
-        self._stopping.set()  # ends WatchCurriculum calls at their next poll
+        self._stopping.set()  # streams end at their next message or poll
+        self._loop.call(self._end_idle_streams())
         self._loop.call(self.grpc_server.stop(grace))
         self._executor.shutdown(wait=True)
         self.registry.close()
@@ -149,12 +155,13 @@ def create_server(
     stopping = threading.Event()
     executor = futures.ThreadPoolExecutor(BLOCKING_THREADS, thread_name_prefix="teacher-rpc")
     loop = _LoopThread()
+    episodes = EpisodeServicer(registry, executor, stopping)
     try:
         grpc_server, health_servicer, port = loop.call(
             _build(
                 address,
                 TeacherServicer(registry),
-                EpisodeServicer(registry, executor, stopping),
+                episodes,
                 executor,
                 token,
                 tls_cert,
@@ -173,7 +180,9 @@ def create_server(
         executor.shutdown()
         registry.close()
         raise ValueError(f"cannot listen on {address!r} (address in use or invalid)")
-    server = TeacherServer(loop, grpc_server, registry, health_servicer, executor, stopping)
+    server = TeacherServer(
+        loop, grpc_server, registry, health_servicer, executor, stopping, episodes
+    )
     return server, port
 
 

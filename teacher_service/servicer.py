@@ -23,6 +23,7 @@ from typing import Any, TypeVar
 
 from teacher_service import convert
 from teacher_service.api import teacher_pb2 as pb
+from teacher_service.errors import UnavailableError
 from teacher_service.models import CurriculumView, IssuedTask, ReportAck
 from teacher_service.registry import Busy, Registry
 from teacher_service.store import Ticket
@@ -112,6 +113,7 @@ class EpisodeServicer:
         self.executor = executor
         self.stopping = stopping
         self._wakeups = _Wakeups()
+        self._idle_streams: set[asyncio.Task[Any]] = set()
 
     async def in_thread(self, function: Callable[..., T], *args: Any) -> T:
         loop = asyncio.get_running_loop()
@@ -200,7 +202,7 @@ class EpisodeServicer:
             yield pb.RunEpisodesResponse(task=convert.task_to_proto(task))
         else:
             yield pb.RunEpisodesResponse()
-        async for request in requests:
+        while (request := await self._next_request(requests)) is not None:
             if request.WhichOneof("kind") != "result":
                 raise ValueError("RunEpisodes takes one 'open' message, then only results")
             result = request.result
@@ -220,6 +222,36 @@ class EpisodeServicer:
                 episodes=ack.episodes,
                 curriculum_changed=ack.curriculum_changed,
             )
+
+    async def _next_request(
+        self, requests: AsyncIterator[pb.RunEpisodesRequest]
+    ) -> pb.RunEpisodesRequest | None:
+        """The stream's next message; on shutdown, UNAVAILABLE instead of waiting for it.
+
+        An episode stream is idle between a student's reports (a whole episode, often
+        seconds), so a draining server would otherwise wait out its whole grace period.
+        Every answered report is already committed; the client re-opens the stream to the
+        restarted server (:class:`teacher_service.client.EpisodeStream` does).
+        """
+        task = asyncio.current_task()
+        assert task is not None
+        if self.stopping.is_set():
+            raise UnavailableError("the teacher service is shutting down")
+        self._idle_streams.add(task)
+        try:
+            return await anext(requests, None)
+        except asyncio.CancelledError:
+            if not self.stopping.is_set():
+                raise  # the client went away
+            task.uncancel()
+            raise UnavailableError("the teacher service is shutting down") from None
+        finally:
+            self._idle_streams.discard(task)
+
+    def end_idle_streams(self) -> None:
+        """(On the loop.) Wake every stream waiting for its client; they end UNAVAILABLE."""
+        for task in list(self._idle_streams):
+            task.cancel()
 
     async def WatchCurriculum(
         self, request: pb.WatchCurriculumRequest, context: Any

@@ -17,10 +17,10 @@ What is stored (schema version 2):
   it, so replay never re-runs a refit; and one every ``snapshot_every`` events.
 
 Writes are *group-committed*: whichever waiting request thread (or the committer thread
-of the asyncio server) holds the lead takes every pending write, runs them in one transaction (should one write fail, the batch is rolled
-back and re-run one transaction per write, so that a bad write fails alone) and only
-then wakes their callers. A caller acknowledges nothing before :meth:`Ticket.wait`
-returns.
+of the asyncio server) holds the lead takes every pending write, runs them in one
+transaction (should one write fail, the batch is rolled back and re-run one transaction
+per write, so that a bad write fails alone) and only then wakes their callers. A caller
+acknowledges nothing before its ticket is done (:meth:`Ticket.wait`, or its callback).
 
 Durability: WAL mode. With ``sync="normal"`` (the default) a committed transaction
 survives the process being killed (``kill -9``): it is in the WAL file, which the OS

@@ -120,3 +120,46 @@ def test_refits_in_worker_processes_give_the_same_curriculum() -> None:
             local.update(t, reward_of(t))
         assert seen == expected
         assert client.curriculum("room", "again").state == local.curriculum_state()
+
+
+def test_shutdown_ends_idle_episode_streams_with_unavailable(tmp_path) -> None:
+    """A stream waiting for its student's next report does not hold the drain for the
+    whole grace period: it ends UNAVAILABLE (clients re-open it to the next server), and
+    every report answered before is durable."""
+    import queue
+
+    import grpc
+
+    from teacher_service.api import teacher_pb2 as pb
+    from teacher_service.server import create_server
+
+    db = str(tmp_path / "teacher.db")
+    server, port = create_server("127.0.0.1:0", db=db)
+    server.start()
+    with TeacherClient(f"127.0.0.1:{port}") as client:
+        client.create_classroom("room", [0, 0], [3, 6])
+        client.add_student("room", "s", "alp-gmm", seed=1)
+        requests: queue.SimpleQueue = queue.SimpleQueue()
+        opening = pb.RunEpisodesRequest.Open(classroom_id="room", student_id="s", first_task=True)
+        requests.put(pb.RunEpisodesRequest(open=opening))
+        responses = client._stub.RunEpisodes(iter(requests.get, None), timeout=60)
+        task = next(responses).task
+        result = pb.EpisodeResult(task_id=task.task_id, reward=1.0)
+        requests.put(pb.RunEpisodesRequest(result=result))
+        assert next(responses).episodes == 1
+        stopper = threading.Thread(target=server.stop, kwargs={"grace": 60.0})
+        stopper.start()  # the stream is idle now: the student "runs its episode"
+        try:
+            next(responses)
+            raise AssertionError("the stream should have ended")
+        except grpc.RpcError as error:
+            assert error.code() == grpc.StatusCode.UNAVAILABLE
+            assert "shutting down" in (error.details() or "")
+        finally:
+            requests.put(None)
+        stopper.join()
+    again, port = create_server("127.0.0.1:0", db=db)
+    again.start()
+    with TeacherClient(f"127.0.0.1:{port}") as client:
+        assert client.get_student("room", "s").episodes == 1
+    again.stop(grace=1.0)
