@@ -54,7 +54,8 @@ __all__ = [
 ]
 
 SCHEMA_VERSION = 2
-"""1: the first layout; 2: adds ``events.request_id`` (migrated in place on open)."""
+"""1: the first layout; 2: adds ``events.request_id`` and the students' ``gmm_backend``
+(a version-1 file is migrated in place when opened)."""
 ISSUE = 0
 REPORT = 1
 SYNC_MODES = ("normal", "full")
@@ -250,19 +251,42 @@ class Store:
                 "INSERT INTO meta VALUES ('schema_version', ?)", (str(SCHEMA_VERSION),)
             )
         elif int(row[0]) == 1:
-            # Version 2 only adds a nullable column: old rows read as "no request id".
-            with self._conn:
-                self._conn.execute("BEGIN IMMEDIATE")
-                self._conn.execute("ALTER TABLE events ADD COLUMN request_id TEXT")
-                self._conn.execute(
-                    "UPDATE meta SET value = ? WHERE key = 'schema_version'",
-                    (str(SCHEMA_VERSION),),
-                )
+            self._migrate_from_1()
         elif int(row[0]) != SCHEMA_VERSION:
             raise StoreError(
                 f"database {self.path!r} has schema version {row[0]}, "
                 f"this server reads version {SCHEMA_VERSION}"
             )
+
+    def _migrate_from_1(self) -> None:
+        """Schema 1 -> 2, in one transaction: add ``events.request_id`` (old rows: none),
+        and pin ``gmm_backend = "sklearn"`` on students whose teacher fits GMMs, since
+        that is what their stored fits and their exact replay were computed with."""
+        from teacher_service.teachers.alp_gmm import LEGACY_GMM_BACKEND
+        from teacher_service.teachers.factory import teacher_hyperparameters
+
+        conn = self._conn
+        conn.execute("BEGIN IMMEDIATE")
+        try:
+            conn.execute("ALTER TABLE events ADD COLUMN request_id TEXT")
+            students = conn.execute("SELECT student_key, spec FROM students").fetchall()
+            for key, spec_json in students:
+                spec = json.loads(spec_json)
+                hyper = spec.setdefault("hyperparameters", {})
+                fits_gmms = "gmm_backend" in teacher_hyperparameters(spec["algorithm"])
+                if fits_gmms and "gmm_backend" not in hyper:
+                    hyper["gmm_backend"] = LEGACY_GMM_BACKEND
+                    conn.execute(
+                        "UPDATE students SET spec = ? WHERE student_key = ?",
+                        (json.dumps(spec), key),
+                    )
+            conn.execute(
+                "UPDATE meta SET value = ? WHERE key = 'schema_version'", (str(SCHEMA_VERSION),)
+            )
+            conn.execute("COMMIT")
+        except BaseException:
+            conn.execute("ROLLBACK")
+            raise
 
     # -- writing -------------------------------------------------------------------
 

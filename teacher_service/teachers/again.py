@@ -142,6 +142,11 @@ class AGAINTeacher(Teacher):
             "alp_gmm": self.alp_gmm.hyperparameters(),
         }
 
+    def upgrade_hyperparameters(self, saved: dict[str, Any]) -> dict[str, Any]:
+        if isinstance(saved.get("alp_gmm"), dict):
+            return {**saved, "alp_gmm": self.alp_gmm.upgrade_hyperparameters(saved["alp_gmm"])}
+        return saved
+
     def _state(self) -> dict[str, Any]:
         return {
             "curriculum": self.curriculum.to_state(),

@@ -24,7 +24,10 @@ from teacher_service.teachers.gaussians import ALPMixture
 from teacher_service.teachers.gmm_fit import Fitter, GMMFitJob, check_backend, fit_in_process
 from teacher_service.teachers.prior import Prior, PriorGMM
 
-__all__ = ["ALPGMMTeacher"]
+__all__ = ["LEGACY_GMM_BACKEND", "ALPGMMTeacher"]
+
+LEGACY_GMM_BACKEND = "sklearn"
+"""The refit backend of teachers stored before ``gmm_backend`` existed (schema 1)."""
 
 # R_raw: mean return of the last episodes run under each GMM (AGAIN appendix B, Eq. 5).
 PRIOR_REWARD_WINDOW = 50
@@ -169,6 +172,10 @@ class ALPGMMTeacher(Teacher):
             "em_max_iter": self.em_max_iter,
             "gmm_backend": self.gmm_backend,
         }
+
+    def upgrade_hyperparameters(self, saved: dict[str, Any]) -> dict[str, Any]:
+        # States saved before gmm_backend existed were fitted by scikit-learn.
+        return {"gmm_backend": LEGACY_GMM_BACKEND, **saved}
 
     def _state(self) -> dict[str, Any]:
         return {

@@ -183,8 +183,13 @@ class Teacher(ABC):
                 f"state was saved on task space {space}, this teacher's is {self.space.to_dict()}"
             )
 
+    def upgrade_hyperparameters(self, saved: dict[str, Any]) -> dict[str, Any]:
+        """Stored hyperparameters of an older state, completed with the values that
+        state was computed with (for keys added since)."""
+        return saved
+
     def _apply_state(self, state: dict[str, Any]) -> None:
-        saved = state.get("hyperparameters", {})
+        saved = self.upgrade_hyperparameters(state.get("hyperparameters", {}))
         if saved != self.hyperparameters():
             raise ValueError(
                 f"state was saved with hyperparameters {saved}, "

@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import json
 import sqlite3
 import threading
 from pathlib import Path
@@ -262,31 +263,66 @@ def test_a_retried_sample_task_gets_the_same_task_even_after_a_restart(tmp_path:
     reloaded.close()
 
 
-def test_a_schema_1_database_is_migrated_and_keeps_its_students(tmp_path: Path) -> None:
+def test_a_schema_1_database_is_migrated_and_continues_exactly(tmp_path: Path) -> None:
+    """A file of the first release: no request ids, teachers without gmm_backend (they
+    fitted with scikit-learn). After the migration they go on exactly, still on sklearn."""
+    from teacher_service.teachers import decode_state, encode_state
+
     db = str(tmp_path / "old.db")
     registry = Registry(Store(db))
     registry.create_classroom(SPEC)
-    registry.add_student("room", "s", TeacherSpec("alp-gmm", 1, FAST_ALP_GMM))
+    legacy = {**FAST_ALP_GMM, "gmm_backend": "sklearn"}
+    registry.add_student("room", "s", TeacherSpec("alp-gmm", 1, legacy))
+    registry.add_student("room", "r", TeacherSpec("random", 2))
     task = registry.sample_task("room", "s")
+    for _ in range(50):  # two refits, so the snapshot holds sklearn fits
+        ack = registry.report_episode("room", "s", task.task_id, reward_of(task.values), None, True)
+        assert ack.next is not None
+        task = ack.next
+    registry.close()
+    expected = _continue(db, task)
+    # Rewrite the file as the first release wrote it.
+    with sqlite3.connect(db) as conn:
+        conn.execute("ALTER TABLE events DROP COLUMN request_id")
+        conn.execute("UPDATE meta SET value = '1' WHERE key = 'schema_version'")
+        for key, spec_json in conn.execute("SELECT student_key, spec FROM students").fetchall():
+            spec = json.loads(spec_json)
+            spec["hyperparameters"].pop("gmm_backend", None)
+            conn.execute(
+                "UPDATE students SET spec = ? WHERE student_key = ?", (json.dumps(spec), key)
+            )
+        for key, blob in conn.execute("SELECT student_key, state FROM snapshots").fetchall():
+            state = decode_state(blob)
+            state["teacher"]["hyperparameters"].pop("gmm_backend", None)
+            conn.execute(
+                "UPDATE snapshots SET state = ? WHERE student_key = ?", (encode_state(state), key)
+            )
+    assert _continue(db, task) == expected
+    migrated = Registry(Store(db))
+    assert migrated.get_student("room", "s").teacher.hyperparameters["gmm_backend"] == "sklearn"
+    assert "gmm_backend" not in migrated.get_student("room", "r").teacher.hyperparameters
+    migrated.close()
+    with sqlite3.connect(db) as conn:
+        version = conn.execute("SELECT value FROM meta WHERE key='schema_version'").fetchone()
+    assert version == ("2",)
+
+
+def _continue(db: str, task: Any) -> list[list[float]]:
+    """Copy ``db``, reopen the copy, run 30 more episodes; the tasks it was given."""
+    import shutil
+
+    copy = db + ".copy"
+    for suffix in ("", "-wal", "-shm"):
+        if Path(db + suffix).exists():
+            shutil.copy(db + suffix, copy + suffix)
+    registry = Registry(Store(copy))
+    seen = []
     for _ in range(30):
         ack = registry.report_episode("room", "s", task.task_id, reward_of(task.values), None, True)
         assert ack.next is not None
         task = ack.next
-    expected = registry.sample_task("room", "s")
+        seen.append(task.values.tolist())
     registry.close()
-    # Rewrite the file as the first schema had it: no request_id column, version 1.
-    with sqlite3.connect(db) as conn:
-        conn.execute("ALTER TABLE events DROP COLUMN request_id")
-        conn.execute("UPDATE meta SET value = '1' WHERE key = 'schema_version'")
-        events = conn.execute("SELECT COUNT(*) FROM events").fetchone()[0]
-        conn.execute(
-            "DELETE FROM events WHERE seq = (SELECT MAX(seq) FROM events)"
-        )  # forget the last issue, so that it is issued again after the migration
-    migrated = Registry(Store(db))
-    assert migrated.sample_task("room", "s").task_id == expected.task_id
-    migrated.close()
-    with sqlite3.connect(db) as conn:
-        assert conn.execute("SELECT value FROM meta WHERE key='schema_version'").fetchone() == (
-            "2",
-        )
-        assert conn.execute("SELECT COUNT(*) FROM events").fetchone()[0] == events
+    for suffix in ("", "-wal", "-shm"):
+        Path(copy + suffix).unlink(missing_ok=True)
+    return seen

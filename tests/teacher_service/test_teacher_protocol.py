@@ -151,6 +151,7 @@ def test_paper_defaults_are_named_hyperparameters():
         "max_components": 10,
         "random_bootstrap": True,
         "em_max_iter": 100,
+        "gmm_backend": "numpy",
     }
     assert teacher_hyperparameters("in-r") == {
         "delta_lp": 0.1,
