@@ -50,6 +50,8 @@ class Protocol:
     episodes: int
     grid_transform: str
     reward_noise: float
+    gmm_backend: str = "numpy"
+    """The ALP-GMM refit backend of every GMM-fitting teacher (alp-gmm, again-*)."""
 
 
 def run_episodes(teacher: Any, student: ToyStudent, episodes: int) -> None:
@@ -78,7 +80,8 @@ def run_seed(args: tuple[int, np.random.SeedSequence, Protocol]) -> dict[str, tu
     scores: dict[str, tuple[float, float]] = {}
 
     first_student = student()
-    alp_gmm = make_teacher("alp-gmm", LOW, HIGH, seeds["alp-gmm"], REWARD_RANGE, rho=0.1)
+    backend = {"gmm_backend": protocol.gmm_backend}
+    alp_gmm = make_teacher("alp-gmm", LOW, HIGH, seeds["alp-gmm"], REWARD_RANGE, rho=0.1, **backend)
     run_episodes(alp_gmm, first_student, half)
     prior = alp_gmm.export_prior()
     at_half = first_student.score()
@@ -92,7 +95,10 @@ def run_seed(args: tuple[int, np.random.SeedSequence, Protocol]) -> dict[str, tu
             second_student = student()
             if fine_tune:
                 second_student.load_state_dict(first_run_competence)
-            teacher = make_teacher(name, LOW, HIGH, seeds[condition], REWARD_RANGE, prior=prior)
+            fits = backend if name.startswith("again") else {}  # IN fits no GMM
+            teacher = make_teacher(
+                name, LOW, HIGH, seeds[condition], REWARD_RANGE, prior=prior, **fits
+            )
             run_episodes(teacher, second_student, protocol.episodes - half)
             scores[condition] = (float("nan"), second_student.score())
 
@@ -188,17 +194,24 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--seed", type=int, default=0, help="root seed of the whole study")
     parser.add_argument("--grid-transform", default="flip", choices=("none", "flip", "shuffle"))
     parser.add_argument("--reward-noise", type=float, default=0.0)
+    parser.add_argument(
+        "--gmm-backend",
+        default="numpy",
+        choices=("numpy", "sklearn"),
+        help="ALP-GMM refit backend (numpy: the default batched EM; sklearn: the reference's)",
+    )
     parser.add_argument("--skip-costs", action="store_true", help="only the protocol table")
     parser.add_argument("--json", type=Path, help="also write the raw scores here")
     args = parser.parse_args(argv)
     limit_threads(1)
 
-    protocol = Protocol(args.episodes, args.grid_transform, args.reward_noise)
+    protocol = Protocol(args.episodes, args.grid_transform, args.reward_noise, args.gmm_backend)
     seeds = np.random.SeedSequence(args.seed).spawn(args.seeds)
     jobs = [(i, s, protocol) for i, s in enumerate(seeds)]
     print(
         f"toy protocol: {args.seeds} seeds x {len(CONDITIONS)} conditions, E = {args.episodes} "
-        f"episodes, grid transform {args.grid_transform!r}, {args.workers} workers",
+        f"episodes, grid transform {args.grid_transform!r}, GMM backend {args.gmm_backend}, "
+        f"{args.workers} workers",
         file=sys.stderr,
     )
     start = time.perf_counter()

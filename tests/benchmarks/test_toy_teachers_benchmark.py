@@ -1,13 +1,15 @@
 """The toy protocol benchmark runs end to end and prints every condition."""
 
+import pytest
+
 from benchmarks import toy_teachers
 
 
-def test_small_protocol_prints_every_condition(capsys, tmp_path):
+@pytest.mark.parametrize("backend", ["numpy", "sklearn"])
+def test_small_protocol_prints_every_condition(capsys, tmp_path, backend):
     out = tmp_path / "scores.json"
-    code = toy_teachers.main(
-        ["--seeds", "2", "--episodes", "1000", "--workers", "1", "--skip-costs", "--json", str(out)]
-    )
+    args = ["--seeds", "2", "--episodes", "1000", "--workers", "1", "--skip-costs"]
+    code = toy_teachers.main([*args, "--json", str(out), "--gmm-backend", backend])
     assert code == 0
     table = capsys.readouterr().out
     for condition in toy_teachers.CONDITIONS:
