@@ -30,6 +30,7 @@ import threading
 import time
 from collections.abc import Iterator
 from concurrent import futures
+from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
 
@@ -202,27 +203,42 @@ def client_main(
     """
     limit_threads(1, include_torch=False)
     run = _sync_students if kind == "sync" else _aio_students
-    results, cpu_s = run(address, students, warmups, episodes, interval_s, start, out)
+    share = Share(address, students, warmups, episodes, interval_s)
+    results, cpu_s = run(share, start, out)
     out.put(("done", (results, cpu_s)))
 
 
-def _sync_students(
-    address: str,
-    students: list[str],
-    warmups: list[int],
-    episodes: int,
-    interval_s: float,
-    start: Any,
-    out: Any,
-) -> tuple[list[tuple[float, bool]], float]:
+@dataclass(frozen=True)
+class Share:
+    """One client process's part of the load."""
+
+    address: str
+    students: list[str]
+    warmups: list[int]
+    episodes: int
+    interval_s: float
+    """Seconds between a student's reports (0: back to back)."""
+
+    def first_due(self, index: int, now: float) -> float:
+        """When student ``index`` reports first: the schedules spread over one interval."""
+        return now + self.interval_s * index / len(self.students)
+
+    def pace(self, due: float, now: float) -> tuple[float, float]:
+        """Seconds to wait before the report due at ``due``, and when the next one is due."""
+        if self.interval_s <= 0:
+            return 0.0, due
+        return max(0.0, due - now), due + self.interval_s
+
+
+def _sync_students(share: Share, start: Any, out: Any) -> tuple[list[tuple[float, bool]], float]:
     from teacher_service.client import TeacherClient
 
     results: list[tuple[float, bool]] = []
     lock = threading.Lock()
-    ready = threading.Barrier(len(students) + 1)
+    ready = threading.Barrier(len(share.students) + 1)
 
     def student_loop(index: int, student: str, warmup: int) -> None:
-        client = TeacherClient(address, timeout=30)
+        client = TeacherClient(share.address, timeout=30)
         own: list[tuple[float, bool]] = []
         with client.episodes(CLASSROOM, student) as stream:
             task = stream.first()
@@ -230,12 +246,10 @@ def _sync_students(
                 task = stream.report(task.task_id, reward_of(task.values))
             ready.wait()
             start.wait()
-            # Spread the students' schedules over one interval.
-            due = time.perf_counter() + interval_s * index / len(students)
-            for _ in range(episodes):
-                if interval_s > 0:
-                    time.sleep(max(0.0, due - time.perf_counter()))
-                    due += interval_s
+            due = share.first_due(index, time.perf_counter())
+            for _ in range(share.episodes):
+                wait_s, due = share.pace(due, time.perf_counter())
+                time.sleep(wait_s)
                 t0 = time.perf_counter()
                 task = stream.report(task.task_id, reward_of(task.values))
                 assert stream.last is not None
@@ -246,7 +260,7 @@ def _sync_students(
 
     threads = [
         threading.Thread(target=student_loop, args=(i, s, w))
-        for i, (s, w) in enumerate(zip(students, warmups, strict=True))
+        for i, (s, w) in enumerate(zip(share.students, share.warmups, strict=True))
     ]
     for thread in threads:
         thread.start()
@@ -259,15 +273,7 @@ def _sync_students(
     return results, time.process_time() - cpu0
 
 
-def _aio_students(
-    address: str,
-    students: list[str],
-    warmups: list[int],
-    episodes: int,
-    interval_s: float,
-    start: Any,
-    out: Any,
-) -> tuple[list[tuple[float, bool]], float]:
+def _aio_students(share: Share, start: Any, out: Any) -> tuple[list[tuple[float, bool]], float]:
     import grpc
 
     from teacher_service.api import teacher_pb2 as pb
@@ -276,7 +282,7 @@ def _aio_students(
     results: list[tuple[float, bool]] = []
 
     async def main() -> float:
-        channel = grpc.aio.insecure_channel(address)
+        channel = grpc.aio.insecure_channel(share.address)
         stub = pb_grpc.TeacherServiceStub(channel)
         warmed = 0
         all_warm, go = asyncio.Event(), asyncio.Event()
@@ -299,15 +305,14 @@ def _aio_students(
             for _ in range(warmup):
                 response = await report(response)
             warmed += 1
-            if warmed == len(students):
+            if warmed == len(share.students):
                 all_warm.set()
             await go.wait()
             loop = asyncio.get_running_loop()
-            due = loop.time() + interval_s * index / len(students)
-            for _ in range(episodes):
-                if interval_s > 0:
-                    await asyncio.sleep(max(0.0, due - loop.time()))
-                    due += interval_s
+            due = share.first_due(index, loop.time())
+            for _ in range(share.episodes):
+                wait_s, due = share.pace(due, loop.time())
+                await asyncio.sleep(wait_s)
                 t0 = time.perf_counter()
                 response = await report(response)
                 results.append((time.perf_counter() - t0, response.curriculum_changed))
@@ -315,7 +320,7 @@ def _aio_students(
 
         tasks = [
             asyncio.create_task(student_loop(i, s, w))
-            for i, (s, w) in enumerate(zip(students, warmups, strict=True))
+            for i, (s, w) in enumerate(zip(share.students, share.warmups, strict=True))
         ]
         await all_warm.wait()
         out.put(("ready", None))
