@@ -10,7 +10,6 @@ from __future__ import annotations
 import argparse
 import logging
 import signal
-import sys
 import threading
 from pathlib import Path
 from typing import Any
@@ -67,9 +66,8 @@ def run(args: argparse.Namespace) -> int:
     from teacher_service.threads import limit_threads
 
     limit_threads(1, include_torch=False)
-    # One student's refit is pure-Python-heavy scikit-learn; a shorter GIL switch interval
-    # lets other students' requests in between its steps (see the benchmark).
-    sys.setswitchinterval(0.001)
+    # Python's default GIL switch interval (5 ms): with refits in worker processes, the
+    # 1 ms that the thread-per-stream server used made no measurable difference.
 
     from teacher_service.auth import read_token_file
     from teacher_service.server import create_server
