@@ -532,7 +532,7 @@ def main() -> None:
         "--rates",
         type=float,
         nargs="*",
-        default=[1000.0, 2000.0],
+        default=[500.0, 1000.0],
         help="offered reports/s of the paced runs (each student reports on a fixed "
         "schedule, with the sync client); none: skip them",
     )
