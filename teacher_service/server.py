@@ -44,8 +44,10 @@ from teacher_service.store import Store
 __all__ = ["DEFAULT_MAX_MESSAGE_BYTES", "TeacherServer", "create_server"]
 
 DEFAULT_MAX_MESSAGE_BYTES = 16 * 1024 * 1024
-BLOCKING_THREADS = 32
-"""Threads for the blocking calls (unary methods, refitting reports, snapshots)."""
+SLOW_STEP_THREADS = 32
+"""Threads for the reports that refit or snapshot (each waits for a refit worker)."""
+CALL_THREADS = 16
+"""Threads for the other blocking calls (unary methods, curriculum reads)."""
 log = logging.getLogger("teacher_service")
 T = TypeVar("T")
 
@@ -81,7 +83,7 @@ class TeacherServer:
         grpc_server: grpc.aio.Server,
         registry: Registry,
         health_servicer: Any,
-        executor: futures.ThreadPoolExecutor,
+        executors: list[futures.ThreadPoolExecutor],
         stopping: threading.Event,
         episodes: EpisodeServicer,
     ) -> None:
@@ -90,7 +92,7 @@ class TeacherServer:
         self.grpc_server = grpc_server
         self.registry = registry
         self.health = health_servicer
-        self._executor = executor
+        self._executors = executors
         self._stopping = stopping
         self._stopped = threading.Event()
 
@@ -113,7 +115,8 @@ class TeacherServer:
         self._stopping.set()  # streams end at their next message or poll
         self._loop.call(self._end_idle_streams())
         self._loop.call(self.grpc_server.stop(grace))
-        self._executor.shutdown(wait=True)
+        for executor in self._executors:
+            executor.shutdown(wait=True)
         self.registry.close()
         self._loop.close()
         self._stopped.set()
@@ -153,16 +156,18 @@ def create_server(
         registry = Registry(Store(db, sync=sync), limits, refit_pool=pool)
     registry.store.start_committer()  # acknowledgements await commits, nobody leads them
     stopping = threading.Event()
-    executor = futures.ThreadPoolExecutor(BLOCKING_THREADS, thread_name_prefix="teacher-rpc")
+    slow_steps = futures.ThreadPoolExecutor(SLOW_STEP_THREADS, thread_name_prefix="teacher-slow")
+    calls = futures.ThreadPoolExecutor(CALL_THREADS, thread_name_prefix="teacher-call")
+    executors = [slow_steps, calls]
     loop = _LoopThread()
-    episodes = EpisodeServicer(registry, executor, stopping)
+    episodes = EpisodeServicer(registry, slow_steps, calls, stopping)
     try:
         grpc_server, health_servicer, port = loop.call(
             _build(
                 address,
                 TeacherServicer(registry),
                 episodes,
-                executor,
+                calls,
                 token,
                 tls_cert,
                 tls_key,
@@ -171,19 +176,24 @@ def create_server(
             )
         )
     except BaseException:
-        loop.close()
-        executor.shutdown()
-        registry.close()
+        _release(loop, executors, registry)
         raise
     if port == 0:
-        loop.close()
-        executor.shutdown()
-        registry.close()
+        _release(loop, executors, registry)
         raise ValueError(f"cannot listen on {address!r} (address in use or invalid)")
     server = TeacherServer(
-        loop, grpc_server, registry, health_servicer, executor, stopping, episodes
+        loop, grpc_server, registry, health_servicer, executors, stopping, episodes
     )
     return server, port
+
+
+def _release(
+    loop: _LoopThread, executors: list[futures.ThreadPoolExecutor], registry: Registry
+) -> None:
+    loop.close()
+    for executor in executors:
+        executor.shutdown()
+    registry.close()
 
 
 async def _build(

@@ -108,16 +108,25 @@ class TeacherServicer:
 class EpisodeServicer:
     """The coroutine methods of the asyncio server (see the module docstring)."""
 
-    def __init__(self, registry: Registry, executor: Executor, stopping: threading.Event):
+    def __init__(
+        self,
+        registry: Registry,
+        slow_steps: Executor,
+        calls: Executor,
+        stopping: threading.Event,
+    ) -> None:
+        """``slow_steps`` runs the reports that refit or snapshot (they wait on the refit
+        workers); ``calls`` runs short blocking reads, which so never queue behind them."""
         self.registry = registry
-        self.executor = executor
+        self.slow_steps = slow_steps
+        self.calls = calls
         self.stopping = stopping
         self._wakeups = _Wakeups()
         self._idle_streams: set[asyncio.Task[Any]] = set()
 
-    async def in_thread(self, function: Callable[..., T], *args: Any) -> T:
+    async def in_thread(self, executor: Executor, function: Callable[..., T], *args: Any) -> T:
         loop = asyncio.get_running_loop()
-        return await loop.run_in_executor(self.executor, partial(function, *args))
+        return await loop.run_in_executor(executor, partial(function, *args))
 
     async def committed(self, ticket: Ticket) -> None:
         """Wait (without blocking the loop) until ``ticket``'s write is committed."""
@@ -136,7 +145,8 @@ class EpisodeServicer:
         try:
             task, ticket = self.registry.sample_task_nowait(*args, False, request_id)
         except Busy:
-            return await self.in_thread(self.registry.sample_task, *args, request_id)
+            sample = self.registry.sample_task
+            return await self.in_thread(self.slow_steps, sample, *args, request_id)
         await self.committed(ticket)
         return task
 
@@ -154,7 +164,7 @@ class EpisodeServicer:
         try:
             ack, ticket = self.registry.report_episode_nowait(*args, blocking=False)
         except Busy:
-            return await self.in_thread(self.registry.report_episode, *args)
+            return await self.in_thread(self.slow_steps, self.registry.report_episode, *args)
         await self.committed(ticket)
         return ack
 
@@ -266,7 +276,10 @@ class EpisodeServicer:
             except RuntimeError:  # the loop is closed: the server has stopped
                 pass
 
-        view, cancel = self.registry.watch(cid, sid, request.recent_limit, deliver)
+        # In a thread: watch() takes the student's lock, which a refit may hold a while.
+        view, cancel = await self.in_thread(
+            self.calls, self.registry.watch, cid, sid, request.recent_limit, deliver
+        )
         try:
             yield convert.curriculum_to_proto(view)
             while not self.stopping.is_set():
