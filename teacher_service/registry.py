@@ -2,15 +2,20 @@
 
 Each student owns a teacher, a lock and a little bookkeeping (its event counter, the
 tasks issued and not reported yet, its recent episodes). A request locks only its own
-student, so one student's ALP-GMM refit (about 100 ms of scikit-learn inside ``update``)
-never blocks another student's requests; the registry-wide lock guards only the
-dictionaries of classrooms and students.
+student, so one student's ALP-GMM refit (10-100 ms inside ``update``) never blocks
+another student's requests; the registry-wide lock guards only the dictionaries of
+classrooms and students.
 
 Durability protocol, per request: under the student's lock, validate, apply to the
 teacher, and queue the matching events (and a snapshot after a refit) with the store;
 then release the lock and wait for the group commit before acknowledging. The store's
 queue is FIFO, so a later request of the same student that saw this state commits after
 it; a duplicate report waits on the student's latest write for the same reason.
+
+The ``*_nowait`` methods stop before that wait and return the store's ticket, for the
+asyncio server (:mod:`teacher_service.servicer`), which awaits it instead; with
+``blocking=False`` they raise :class:`Busy`, changing nothing, rather than wait for a
+student's lock or run a refit or a snapshot on the event loop.
 """
 
 from __future__ import annotations

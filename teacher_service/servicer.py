@@ -116,7 +116,8 @@ class EpisodeServicer:
         stopping: threading.Event,
     ) -> None:
         """``slow_steps`` runs the reports that refit or snapshot (they wait on the refit
-        workers); ``calls`` runs short blocking reads, which so never queue behind them."""
+        workers); ``calls`` runs the short blocking calls, so that those never queue
+        behind refits."""
         self.registry = registry
         self.slow_steps = slow_steps
         self.calls = calls
