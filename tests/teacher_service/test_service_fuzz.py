@@ -115,13 +115,15 @@ def add_student(draw: st.DrawFn) -> tuple[str, Any]:
     hyper = {}
     for key in draw(st.lists(st.sampled_from([*HYPER, "bogus"]), max_size=3, unique=True)):
         value = HYPER.get(key, 1.0)
-        kind = draw(st.sampled_from(["number", "integer", "vector", "flag"]))
+        kind = draw(st.sampled_from(["number", "integer", "vector", "flag", "text"]))
         if kind == "number":
             hyper[key] = pb.HyperparameterValue(number=float(value))
         elif kind == "integer":
             hyper[key] = pb.HyperparameterValue(integer=int(value))
         elif kind == "flag":
             hyper[key] = pb.HyperparameterValue(flag=True)
+        elif kind == "text":
+            hyper[key] = pb.HyperparameterValue(text=draw(st.sampled_from(["numpy", "x", ""])))
         else:
             hyper[key] = pb.HyperparameterValue(vector=pb.DoubleList(values=[value]))
     request = pb.AddStudentRequest(
@@ -158,7 +160,12 @@ def add_student(draw: st.DrawFn) -> tuple[str, Any]:
 
 @st.composite
 def sample_task(draw: st.DrawFn) -> tuple[str, Any]:
-    return "SampleTask", pb.SampleTaskRequest(classroom_id=draw(ids), student_id=draw(ids))
+    # Request ids: none, a few repeated ones (retries), or odd text (refused).
+    request_id = draw(st.one_of(st.just(""), st.sampled_from(["r1", "r2"]), st.text(max_size=200)))
+    request = pb.SampleTaskRequest(
+        classroom_id=draw(ids), student_id=draw(ids), request_id=request_id
+    )
+    return "SampleTask", request
 
 
 @st.composite
