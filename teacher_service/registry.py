@@ -20,6 +20,7 @@ student's lock or run a refit or a snapshot on the event loop.
 
 from __future__ import annotations
 
+import logging
 import math
 import re
 import threading
@@ -61,6 +62,8 @@ from teacher_service.teachers import (
 from teacher_service.teachers.task_space import RewardRange, TaskSpace
 
 __all__ = ["Busy", "Limits", "Registry"]
+
+log = logging.getLogger("teacher_service")
 
 _ID = re.compile(r"^[A-Za-z0-9._-]{1,128}$")
 _TASK_ID = re.compile(r"^t(\d{1,18})\.(\d{1,18})$")
@@ -225,23 +228,36 @@ class Registry:
     """Every classroom and student of one service, backed by one :class:`Store`."""
 
     def __init__(
-        self, store: Store, limits: Limits | None = None, refit_pool: RefitPool | None = None
+        self,
+        store: Store,
+        limits: Limits | None = None,
+        refit_pool: RefitPool | None = None,
+        lazy: bool = False,
     ) -> None:
+        """``lazy``: load each stored student on its first use (or by :meth:`preload`)
+        instead of all of them here, so that a restarted service answers at once."""
         self.store = store
         self.limits = limits or Limits()
         self.refit_pool = refit_pool
         self._lock = threading.Lock()
         self._classrooms: dict[str, ClassroomSpec] = {}
         self._students: dict[str, dict[str, _Student]] = {}
+        self._unloaded: dict[tuple[str, str], StudentRow] = {}
+        """Stored students not loaded yet (lazy mode), by (classroom id, student id)."""
+        self._load_lock = threading.Lock()  # one student is restored at a time
         self._next_key = 1
         self._failed: str | None = None
         self._closed = False
-        self._load()
+        self._load(lazy)
 
     # -- start-up --------------------------------------------------------------------
 
-    def _load(self) -> None:
-        for classroom_id, spec in self.store.classrooms():
+    def _load(self, lazy: bool) -> None:
+        with self.store.reading():
+            classrooms = self.store.classrooms()
+            rows = self.store.students()
+            self._next_key = self.store.next_student_key()
+        for classroom_id, spec in classrooms:
             self._classrooms[classroom_id] = ClassroomSpec(
                 classroom_id,
                 tuple(spec["names"]),
@@ -250,10 +266,53 @@ class Registry:
                 (spec["reward_range"][0], spec["reward_range"][1]),
             )
             self._students[classroom_id] = {}
-        for row in self.store.students():
-            student = self._restore(row)
-            self._students[row.classroom_id][row.student_id] = student
-        self._next_key = self.store.next_student_key()
+        self._unloaded = {(row.classroom_id, row.student_id): row for row in rows}
+        if not lazy:
+            self.preload()
+
+    def preload(self, stop_on_error: bool = True) -> int:
+        """Load every student not loaded yet (in the order they were added); how many.
+
+        A lazy service runs this in a background thread; requests for a student it has
+        not reached load that one first. A student whose log cannot be replayed raises
+        :class:`StoreError` (with ``stop_on_error``) or is logged and skipped: it stays
+        unusable, every request for it fails with that error, the others are served.
+        """
+        loaded = 0
+        for classroom_id, student_id in sorted(self._unloaded, key=self._unloaded_key):
+            if self._closed:
+                break
+            try:
+                if self._load_student(classroom_id, student_id) is not None:
+                    loaded += 1
+            except Exception:
+                if self._closed:
+                    break  # the store closed under us: the service is stopping
+                if stop_on_error:
+                    raise
+                log.exception("cannot load student %r of %r", student_id, classroom_id)
+        return loaded
+
+    def _unloaded_key(self, ids: tuple[str, str]) -> int:
+        row = self._unloaded.get(ids)
+        return row.key if row is not None else 0
+
+    def _load_student(self, classroom_id: str, student_id: str) -> _Student | None:
+        """Restore one stored student (if nobody did meanwhile); None if it is gone."""
+        with self._load_lock:
+            loaded = self._students.get(classroom_id, {}).get(student_id)
+            if loaded is not None:
+                return loaded
+            row = self._unloaded.get((classroom_id, student_id))
+            if row is None:
+                return None
+            with self.store.reading():
+                student = self._restore(row)
+            with self._lock:
+                if self._unloaded.pop((classroom_id, student_id), None) is None:
+                    return None  # its classroom was deleted meanwhile
+                self._students[classroom_id][student_id] = student
+            return student
 
     def _restore(self, row: StudentRow) -> _Student:
         classroom = self._classrooms[row.classroom_id]
@@ -347,6 +406,8 @@ class Registry:
 
     def get_classroom(self, classroom_id: str) -> ClassroomInfo:
         spec = self._classroom(classroom_id)
+        for cid, sid in [ids for ids in self._unloaded if ids[0] == classroom_id]:
+            self._load_student(cid, sid)
         students = list(self._students.get(classroom_id, {}).values())
         infos = []
         for student in students:
@@ -370,6 +431,8 @@ class Registry:
             self._classroom(classroom_id)
             students = self._students.pop(classroom_id)
             del self._classrooms[classroom_id]
+            for ids in [ids for ids in self._unloaded if ids[0] == classroom_id]:
+                del self._unloaded[ids]
             for student in students.values():
                 with student.lock:
                     student.deleted = True
@@ -423,11 +486,15 @@ class Registry:
         with self._lock:
             if classroom_id not in self._students:
                 raise NotFoundError(f"classroom {classroom_id!r} was deleted")
-            if student_id in self._students[classroom_id]:
+            if (
+                student_id in self._students[classroom_id]
+                or (classroom_id, student_id) in self._unloaded
+            ):
                 raise AlreadyExistsError(
                     f"student {student_id!r} already exists in classroom {classroom_id!r}"
                 )
-            if sum(len(s) for s in self._students.values()) >= self.limits.max_students:
+            held = sum(len(s) for s in self._students.values()) + len(self._unloaded)
+            if held >= self.limits.max_students:
                 raise ResourceExhaustedError(
                     f"the service holds its maximum of {self.limits.max_students} students"
                 )
@@ -484,7 +551,7 @@ class Registry:
         self._check_usable()
         if request_id:
             check_id("request", request_id)
-        student = self._student(classroom_id, student_id)
+        student = self._student(classroom_id, student_id, load=blocking)
         with _locked(student, blocking):
             self._check_alive(student)
             earlier = student.requests.get(request_id) if request_id else None
@@ -530,7 +597,7 @@ class Registry:
         wait for the student's lock or run a slow step: a refit, or a snapshot.
         """
         self._check_usable()
-        student = self._student(classroom_id, student_id)
+        student = self._student(classroom_id, student_id, load=blocking)
         n = self._task_number(student, task_id)
         if isinstance(reward, bool) or not isinstance(reward, int | float):
             raise ValueError(f"reward must be a number, got {type(reward).__name__}")
@@ -578,9 +645,12 @@ class Registry:
         return ack, ticket
 
     def open_student(self, classroom_id: str, student_id: str) -> None:
-        """Check that a student exists (the start of an episode stream)."""
+        """Check that a student exists (the start of an episode stream); loads nothing."""
         self._check_usable()
-        self._student(classroom_id, student_id)
+        try:
+            self._student(classroom_id, student_id, load=False)
+        except Busy:
+            pass  # stored, not loaded yet: its first report loads it
 
     # -- curriculum ----------------------------------------------------------------------
 
@@ -673,14 +743,20 @@ class Registry:
         except (KeyError, TypeError):
             raise NotFoundError(f"no classroom {classroom_id!r}") from None
 
-    def _student(self, classroom_id: str, student_id: str) -> _Student:
+    def _student(self, classroom_id: str, student_id: str, load: bool = True) -> _Student:
+        """The student; not loaded yet: load it now, or raise :class:`Busy` if not ``load``."""
         self._classroom(classroom_id)
         try:
             return self._students[classroom_id][student_id]
         except (KeyError, TypeError):
-            raise NotFoundError(
-                f"no student {student_id!r} in classroom {classroom_id!r}"
-            ) from None
+            pass
+        if (classroom_id, student_id) in self._unloaded:
+            if not load:
+                raise Busy(f"student {student_id!r} is not loaded yet")
+            student = self._load_student(classroom_id, student_id)
+            if student is not None:
+                return student
+        raise NotFoundError(f"no student {student_id!r} in classroom {classroom_id!r}")
 
     def _task_number(self, student: _Student, task_id: str) -> int:
         match = _TASK_ID.match(task_id) if isinstance(task_id, str) else None

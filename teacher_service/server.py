@@ -99,6 +99,10 @@ class TeacherServer:
     def start(self) -> None:
         self._loop.call(self.grpc_server.start())
         self._loop.call(self._set_health(health_pb2.HealthCheckResponse.SERVING))
+        # Students of a reopened database not used yet load in the background.
+        threading.Thread(
+            target=self.registry.preload, args=(False,), name="teacher-preload", daemon=True
+        ).start()
 
     async def _end_idle_streams(self) -> None:
         self._episodes.end_idle_streams()
@@ -153,7 +157,8 @@ def create_server(
         raise ValueError("TLS needs both a certificate and its private key")
     if registry is None:
         pool = RefitPool(refit_workers) if refit_workers > 0 else None
-        registry = Registry(Store(db, sync=sync), limits, refit_pool=pool)
+        # Lazy: answer at once after a restart; start() loads the rest in the background.
+        registry = Registry(Store(db, sync=sync), limits, refit_pool=pool, lazy=True)
     registry.store.start_committer()  # acknowledgements await commits, nobody leads them
     stopping = threading.Event()
     slow_steps = futures.ThreadPoolExecutor(SLOW_STEP_THREADS, thread_name_prefix="teacher-slow")

@@ -35,6 +35,7 @@ import sqlite3
 import threading
 import time
 from collections.abc import Callable, Iterator, Sequence
+from contextlib import contextmanager
 from dataclasses import dataclass
 from typing import Any
 
@@ -203,6 +204,14 @@ class Store:
             self._conn.execute(f"PRAGMA synchronous={sync.upper()}")
             self._conn.executescript(_SCHEMA)
             self._check_schema()
+            # Reads (the registry loading students, possibly while the service already
+            # writes) use a connection of their own: they see committed data only and
+            # never interleave with a write transaction. ":memory:" is one connection.
+            self._read_conn = (
+                self._conn
+                if path == ":memory:"
+                else sqlite3.connect(path, isolation_level=None, check_same_thread=False)
+            )
         except sqlite3.Error as error:
             raise StoreError(f"cannot open the database {path!r}: {error}") from error
         # Group commit without a writer thread (leader/follower): a thread that waits
@@ -216,6 +225,7 @@ class Store:
         self._committing = False
         self._closed = False
         self._committer: threading.Thread | None = None
+        self._read_lock = threading.Lock()  # one reader at a time on the read connection
 
     def start_committer(self) -> None:
         """Also commit from a background thread, whenever writes wait and nobody commits.
@@ -387,6 +397,9 @@ class Store:
                 self._lead()
             else:
                 time.sleep(0.001)
+        with self._read_lock:
+            if self._read_conn is not self._conn:
+                self._read_conn.close()
         self._conn.close()
 
     # -- operations (to pass to submit) ----------------------------------------------
@@ -442,18 +455,26 @@ class Store:
     def op_snapshot(key: int, seq: int, state: bytes) -> Op:
         return ("INSERT OR REPLACE INTO snapshots VALUES (?, ?, ?)", (key, seq, state))
 
-    # -- reading (at start-up, before any write) -------------------------------------
+    # -- reading (committed data; the caller holds :meth:`reading`) --------------------
+
+    @contextmanager
+    def reading(self) -> Iterator[None]:
+        """Hold the read connection for a sequence of reads (one thread at a time)."""
+        with self._read_lock:
+            yield
 
     def next_student_key(self) -> int:
-        row = self._conn.execute("SELECT value FROM meta WHERE key='next_student_key'").fetchone()
+        row = self._read_conn.execute(
+            "SELECT value FROM meta WHERE key='next_student_key'"
+        ).fetchone()
         return 1 if row is None else int(row[0])
 
     def classrooms(self) -> list[tuple[str, dict[str, Any]]]:
-        rows = self._conn.execute("SELECT classroom_id, spec FROM classrooms ORDER BY 1")
+        rows = self._read_conn.execute("SELECT classroom_id, spec FROM classrooms ORDER BY 1")
         return [(cid, json.loads(spec)) for cid, spec in rows]
 
     def students(self) -> list[StudentRow]:
-        rows = self._conn.execute(
+        rows = self._read_conn.execute(
             "SELECT student_key, classroom_id, student_id, spec, prior FROM students ORDER BY 1"
         )
         return [
@@ -464,23 +485,22 @@ class Store:
         ]
 
     def snapshot(self, key: int) -> tuple[int, bytes] | None:
-        row = self._conn.execute(
+        row = self._read_conn.execute(
             "SELECT seq, state FROM snapshots WHERE student_key = ?", (key,)
         ).fetchone()
         return None if row is None else (int(row[0]), bytes(row[1]))
 
-    def events_after(self, key: int, seq: int) -> Iterator[EventRow]:
-        rows = self._conn.execute(
+    def events_after(self, key: int, seq: int) -> list[EventRow]:
+        rows = self._read_conn.execute(
             "SELECT seq, kind, task_n, task, reward, next_n FROM events "
             "WHERE student_key = ? AND seq > ? ORDER BY seq",
             (key, seq),
-        )
-        for row in rows:
-            yield _event(row)
+        ).fetchall()
+        return [_event(row) for row in rows]
 
     def last_reports(self, key: int, limit: int) -> list[EventRow]:
         """The ``limit`` latest report events of a student, oldest first."""
-        rows = self._conn.execute(
+        rows = self._read_conn.execute(
             "SELECT seq, kind, task_n, task, reward, next_n FROM events "
             "WHERE student_key = ? AND kind = ? ORDER BY seq DESC LIMIT ?",
             (key, REPORT, limit),
@@ -490,7 +510,7 @@ class Store:
     def last_requests(self, key: int, limit: int) -> list[tuple[str, EventRow]]:
         """The ``limit`` latest issue events of a student that carry a request id, oldest
         first, with that id."""
-        rows = self._conn.execute(
+        rows = self._read_conn.execute(
             "SELECT seq, kind, task_n, task, reward, next_n, request_id FROM events "
             "WHERE student_key = ? AND kind = ? AND request_id IS NOT NULL "
             "ORDER BY seq DESC LIMIT ?",
@@ -499,7 +519,7 @@ class Store:
         return [(str(row[-1]), _event(row[:-1])) for row in reversed(rows)]
 
     def last_seq(self, key: int) -> int:
-        row = self._conn.execute(
+        row = self._read_conn.execute(
             "SELECT MAX(seq) FROM events WHERE student_key = ?", (key,)
         ).fetchone()
         return 0 if row[0] is None else int(row[0])

@@ -326,3 +326,64 @@ def _continue(db: str, task: Any) -> list[list[float]]:
     for suffix in ("", "-wal", "-shm"):
         Path(copy + suffix).unlink(missing_ok=True)
     return seen
+
+
+def test_a_lazy_registry_loads_students_on_first_use_and_continues_exactly(
+    tmp_path: Path, prior: dict
+) -> None:
+    db = str(tmp_path / "service.db")
+    registry = Registry(Store(db))
+    populate(registry, prior)
+    script(registry, range(6), [])
+    registry.close()
+    eager = Registry(Store(db))
+    expected: list[Any] = []
+    script(eager, range(6, 9), expected)
+    eager.close()
+
+    registry = Registry(Store(db + ".lazy"))  # the same history again, reopened lazily
+    populate(registry, prior)
+    script(registry, range(6), [])
+    registry.close()
+    lazy = Registry(Store(db + ".lazy"), lazy=True)
+    assert lazy._unloaded and not any(lazy._students.values())  # nothing loaded yet
+    with pytest.raises(AlreadyExistsError):
+        lazy.add_student("room", "alp", TeacherSpec("random", 9))  # stored, not loaded
+    got: list[Any] = []
+    script(lazy, range(6, 9), got)  # each student loads on its first request
+    assert got == expected
+    assert lazy.preload() == 0  # all were loaded by their requests
+    lazy.close()
+
+
+def test_a_lazy_registry_lists_deletes_and_isolates_a_broken_student(tmp_path: Path) -> None:
+    db = str(tmp_path / "service.db")
+    registry = Registry(Store(db))
+    registry.create_classroom(SPEC)
+    for i, sid in enumerate(("a", "b", "c")):
+        registry.add_student("room", sid, TeacherSpec("random", i))
+        registry.sample_task("room", sid)
+        registry.sample_task("room", sid)
+    registry.close()
+    with sqlite3.connect(db) as conn:  # corrupt b's log
+        key = conn.execute("SELECT student_key FROM students WHERE student_id='b'").fetchone()
+        conn.execute(
+            "UPDATE events SET task = ? WHERE student_key = ? AND seq = 2",
+            (np.zeros(2).tobytes(), key[0]),
+        )
+    lazy = Registry(Store(db), lazy=True)
+    assert lazy.preload(stop_on_error=False) == 2  # a and c; b is logged and skipped
+    assert lazy.get_student("room", "c").tasks_issued == 2
+    with pytest.raises(StoreError, match="diverged"):
+        lazy.sample_task("room", "b")
+    lazy.close()
+
+    lazy = Registry(Store(db), lazy=True)
+    assert lazy.get_student("room", "a").tasks_issued == 2
+    lazy.delete_classroom("room")  # b and c were never loaded
+    with pytest.raises(NotFoundError):
+        lazy.get_student("room", "c")
+    lazy.create_classroom(SPEC)
+    fresh = lazy.add_student("room", "c", TeacherSpec("random", 5))
+    assert fresh.tasks_issued == 0
+    lazy.close()
