@@ -189,6 +189,13 @@ class ExperimentSpec:
                 raise ValueError(
                     f"[teacher_hyperparameters.{name}]: unknown {unknown}; known: {sorted(known)}"
                 )
+            if "gmm_backend" in overrides:  # a typo here would only fail mid-experiment
+                from teacher_service.teachers.gmm_fit import check_backend
+
+                try:
+                    check_backend(overrides["gmm_backend"])
+                except ValueError as error:
+                    raise ValueError(f"[teacher_hyperparameters.{name}]: {error}") from None
         if self.student != "toy" and self.test_set:
             from student_worker.test_sets import TEST_SET_NAMES
 

@@ -56,6 +56,7 @@ def test_seeds_as_count_or_list_and_defaults():
         ({"resources": {"gpus": 1}}, "unknown keys"),
         ({"toy": {"cells_per_dim": 1}}, "cells_per_dim"),
         ({"teacher_hyperparameters": {"alp-gmm": {"rhoo": 0.1}}}, "unknown"),
+        ({"teacher_hyperparameters": {"again-r": {"gmm_backend": "torch"}}}, "GMM backend"),
         ({"conditions": ["random", "random"]}, "twice"),
         ({"name": "a b"}, "name must be"),
     ],
