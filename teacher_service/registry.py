@@ -279,7 +279,9 @@ class Registry:
         unusable, every request for it fails with that error, the others are served.
         """
         loaded = 0
-        for classroom_id, student_id in sorted(self._unloaded, key=self._unloaded_key):
+        # list(...) copies atomically: requests pop entries while this runs.
+        for row in sorted(list(self._unloaded.values()), key=lambda row: row.key):
+            classroom_id, student_id = row.classroom_id, row.student_id
             if self._closed:
                 break
             try:
@@ -293,9 +295,9 @@ class Registry:
                 log.exception("cannot load student %r of %r", student_id, classroom_id)
         return loaded
 
-    def _unloaded_key(self, ids: tuple[str, str]) -> int:
-        row = self._unloaded.get(ids)
-        return row.key if row is not None else 0
+    def _unloaded_in(self, classroom_id: str) -> list[tuple[str, str]]:
+        """The ids of a classroom's students not loaded yet (a copy: loads pop them)."""
+        return [ids for ids in list(self._unloaded) if ids[0] == classroom_id]
 
     def _load_student(self, classroom_id: str, student_id: str) -> _Student | None:
         """Restore one stored student (if nobody did meanwhile); None if it is gone."""
@@ -406,7 +408,7 @@ class Registry:
 
     def get_classroom(self, classroom_id: str) -> ClassroomInfo:
         spec = self._classroom(classroom_id)
-        for cid, sid in [ids for ids in self._unloaded if ids[0] == classroom_id]:
+        for cid, sid in self._unloaded_in(classroom_id):
             self._load_student(cid, sid)
         students = list(self._students.get(classroom_id, {}).values())
         infos = []
@@ -431,7 +433,7 @@ class Registry:
             self._classroom(classroom_id)
             students = self._students.pop(classroom_id)
             del self._classrooms[classroom_id]
-            for ids in [ids for ids in self._unloaded if ids[0] == classroom_id]:
+            for ids in self._unloaded_in(classroom_id):
                 del self._unloaded[ids]
             for student in students.values():
                 with student.lock:
@@ -636,7 +638,7 @@ class Registry:
                     ops.append(issue_op)
                     student.remember_answer(n, answer)
                 student.since_snapshot += len(ops)
-                if changed or student.since_snapshot >= self.limits.snapshot_every:
+                if changed or self._snapshot_due(student):
                     ops.append(student.snapshot_op())
                 ticket = self._submit(student, ops)
                 ack = ReportAck(False, student.teacher.episodes, changed, nxt)
@@ -800,22 +802,22 @@ class Registry:
             teacher.use_fitter(self.refit_pool.fit)
         return teacher
 
+    def _snapshot_due(self, student: _Student, coming: int = 0) -> bool:
+        """Whether a snapshot is due once ``coming`` more events are logged."""
+        return student.since_snapshot + coming >= self.limits.snapshot_every
+
     def _slow_report(self, student: _Student) -> bool:
-        """Whether the next report of ``student`` refits its GMM or writes a snapshot."""
-        due = student.since_snapshot + 2 >= self.limits.snapshot_every
-        return due or will_refit(student.teacher)
+        """Whether the next report of ``student`` (report + issue: two events) refits its
+        GMM or writes a snapshot."""
+        return self._snapshot_due(student, coming=2) or will_refit(student.teacher)
 
     def check_committed(self, ticket: Ticket) -> None:
         """After a ticket finished (callback): raise as :meth:`_wait` would if it failed."""
         try:
             ticket.raise_error()
         except StoreError as error:
-            self.check_committed_error(error)
-
-    def check_committed_error(self, error: StoreError) -> None:
-        """A write failed or timed out: memory is now ahead of the file, stop acknowledging."""
-        self._failed = str(error)
-        raise error
+            self._failed = str(error)  # memory is now ahead of the file
+            raise
 
     def _wait(self, ticket: Ticket) -> None:
         try:

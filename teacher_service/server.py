@@ -25,6 +25,7 @@ import sys
 import threading
 from collections.abc import AsyncIterator, Callable, Coroutine
 from concurrent import futures
+from functools import partial
 from typing import Any, TypeVar
 
 import grpc
@@ -38,7 +39,7 @@ from teacher_service.auth import BearerTokenInterceptor
 from teacher_service.errors import status_for
 from teacher_service.offload import RefitPool
 from teacher_service.registry import Limits, Registry
-from teacher_service.servicer import ASYNC_METHODS, EpisodeServicer, TeacherServicer
+from teacher_service.servicer import ASYNC_METHODS, EpisodeServicer, TeacherServicer, in_thread
 from teacher_service.store import Store
 
 __all__ = ["DEFAULT_MAX_MESSAGE_BYTES", "TeacherServer", "create_server"]
@@ -205,7 +206,7 @@ async def _build(
     address: str,
     servicer: TeacherServicer,
     episodes: EpisodeServicer,
-    executor: futures.Executor,
+    calls: futures.Executor,
     token: str | None,
     tls_cert: bytes | None,
     tls_key: bytes | None,
@@ -223,7 +224,7 @@ async def _build(
         ],
         maximum_concurrent_rpcs=max_workers,
     )
-    grpc_server.add_generic_rpc_handlers((_generic_handler(servicer, episodes, executor),))
+    grpc_server.add_generic_rpc_handlers((_generic_handler(servicer, episodes, calls),))
     health_servicer = health.aio.HealthServicer()
     health_pb2_grpc.add_HealthServicer_to_server(health_servicer, grpc_server)
     for name in ("", SERVICE_NAME):
@@ -246,8 +247,10 @@ async def _build(
 
 
 def _generic_handler(
-    servicer: TeacherServicer, episodes: EpisodeServicer, executor: futures.Executor
+    servicer: TeacherServicer, episodes: EpisodeServicer, calls: futures.Executor
 ) -> grpc.GenericRpcHandler:
+    """Every method of the proto: the coroutines of ``episodes``, the rest of ``servicer``
+    run on the ``calls`` thread pool."""
     service = pb.DESCRIPTOR.services_by_name["TeacherService"]
     handlers = {}
     for method in service.methods:
@@ -255,7 +258,7 @@ def _generic_handler(
         if method.name in ASYNC_METHODS:
             behaviour = getattr(episodes, method.name)
         else:
-            behaviour = _in_thread(getattr(servicer, method.name), executor)
+            behaviour = partial(in_thread, calls, getattr(servicer, method.name))
         handlers[method.name] = _method_handler(
             method.name,
             behaviour,
@@ -264,16 +267,6 @@ def _generic_handler(
             method.server_streaming,
         )
     return grpc.method_handlers_generic_handler(SERVICE_NAME, handlers)
-
-
-def _in_thread(body: Callable[..., T], executor: futures.Executor) -> Callable[..., Any]:
-    """A coroutine method that runs the blocking ``body`` on ``executor``."""
-
-    async def behaviour(request: Any, context: Any) -> T:
-        loop = asyncio.get_running_loop()
-        return await loop.run_in_executor(executor, body, request, context)
-
-    return behaviour
 
 
 def _parse(request_class: type, raw: bytes, name: str) -> Any:

@@ -28,7 +28,7 @@ from teacher_service.models import CurriculumView, IssuedTask, ReportAck
 from teacher_service.registry import Busy, Registry
 from teacher_service.store import Ticket
 
-__all__ = ["ASYNC_METHODS", "EpisodeServicer", "TeacherServicer"]
+__all__ = ["ASYNC_METHODS", "EpisodeServicer", "TeacherServicer", "in_thread"]
 
 _WATCH_POLL_S = 0.5
 """How often an idle WatchCurriculum call checks whether the server is stopping."""
@@ -125,10 +125,6 @@ class EpisodeServicer:
         self._wakeups = _Wakeups()
         self._idle_streams: set[asyncio.Task[Any]] = set()
 
-    async def in_thread(self, executor: Executor, function: Callable[..., T], *args: Any) -> T:
-        loop = asyncio.get_running_loop()
-        return await loop.run_in_executor(executor, partial(function, *args))
-
     async def committed(self, ticket: Ticket) -> None:
         """Wait (without blocking the loop) until ``ticket``'s write is committed."""
         if not ticket.done:
@@ -147,7 +143,7 @@ class EpisodeServicer:
             task, ticket = self.registry.sample_task_nowait(*args, False, request_id)
         except Busy:
             sample = self.registry.sample_task
-            return await self.in_thread(self.slow_steps, sample, *args, request_id)
+            return await in_thread(self.slow_steps, sample, *args, request_id)
         await self.committed(ticket)
         return task
 
@@ -165,7 +161,7 @@ class EpisodeServicer:
         try:
             ack, ticket = self.registry.report_episode_nowait(*args, blocking=False)
         except Busy:
-            return await self.in_thread(self.slow_steps, self.registry.report_episode, *args)
+            return await in_thread(self.slow_steps, self.registry.report_episode, *args)
         await self.committed(ticket)
         return ack
 
@@ -278,7 +274,7 @@ class EpisodeServicer:
                 pass
 
         # In a thread: watch() takes the student's lock, which a refit may hold a while.
-        view, cancel = await self.in_thread(
+        view, cancel = await in_thread(
             self.calls, self.registry.watch, cid, sid, request.recent_limit, deliver
         )
         try:
@@ -294,6 +290,12 @@ class EpisodeServicer:
                 yield convert.curriculum_to_proto(changed)
         finally:
             cancel()
+
+
+async def in_thread(executor: Executor, function: Callable[..., T], *args: Any) -> T:
+    """``function(*args)`` run on ``executor``, awaited without blocking the loop."""
+    loop = asyncio.get_running_loop()
+    return await loop.run_in_executor(executor, partial(function, *args))
 
 
 class _Wakeups:
