@@ -189,7 +189,7 @@ class SACAgent:
         self.episode_steps += 1
         n = 0
         if cfg.update_schedule == "interleaved":
-            n = int(self.env_steps % cfg.train_freq == 0)
+            n = cfg.gradient_steps if self.env_steps % cfg.train_freq == 0 else 0
         elif terminated or truncated:
             n = -(-self.episode_steps // cfg.train_freq)  # ceil(L / train_freq)
         if terminated or truncated:

@@ -67,17 +67,25 @@ class SACConfig:
     at most ``update_after / train_freq`` of the run's millions of gradient steps."""
 
     train_freq: int = 10
-    """Environment steps per gradient step."""
+    """Environment steps per gradient step (``"episode_end"``), or per burst of
+    ``gradient_steps`` gradient steps (``"interleaved"``)."""
+
+    gradient_steps: int = 1
+    """Gradient steps of one burst in the ``"interleaved"`` schedule: after every
+    ``train_freq``-th environment step, ``gradient_steps`` steps in a row (Stable-Baselines3's
+    ``train_freq`` / ``gradient_steps`` pair; RL Zoo's BipedalWalker-v3 setting is 64 / 64).
+    Must be 1 with ``"episode_end"``, whose ratio is ``1 / train_freq`` by construction."""
 
     update_schedule: UpdateSchedule = "episode_end"
     """When the gradient steps run.
 
     ``"episode_end"`` (default, the reference's behaviour): after each episode of length L,
     ``ceil(L / train_freq)`` steps in a row, so the policy is constant within an episode, as
-    in the paper. ``"interleaved"``: one step after every ``train_freq``-th environment step
-    (Stable-Baselines3's ``train_freq``), which spreads the compute evenly instead of
-    pausing for up to 200 steps at the end of a 2000-step episode. Both give the same number
-    of gradient steps up to the per-episode rounding of the ceiling.
+    in the paper. ``"interleaved"``: ``gradient_steps`` steps after every ``train_freq``-th
+    environment step (Stable-Baselines3's ``train_freq`` / ``gradient_steps``), which spreads
+    the compute evenly instead of pausing for up to 200 steps at the end of a 2000-step
+    episode. With ``gradient_steps = 1`` both give the same number of gradient steps up to
+    the per-episode rounding of the ceiling.
     """
 
     log_std_bounds: tuple[float, float] = (-20.0, 2.0)
@@ -124,6 +132,13 @@ class SACConfig:
             raise ValueError(f"train_freq must be >= 1, got {self.train_freq}")
         if self.update_schedule not in ("episode_end", "interleaved"):
             raise ValueError(f"unknown update_schedule {self.update_schedule!r}")
+        if self.gradient_steps < 1:
+            raise ValueError(f"gradient_steps must be >= 1, got {self.gradient_steps}")
+        if self.gradient_steps != 1 and self.update_schedule != "interleaved":
+            raise ValueError(
+                "gradient_steps > 1 needs update_schedule='interleaved' "
+                f"(got {self.update_schedule!r}, whose ratio is 1 / train_freq)"
+            )
         if self.precision not in ("fp32", "bf16"):
             raise ValueError(f"precision must be 'fp32' or 'bf16', got {self.precision!r}")
         lo, hi = self.log_std_bounds

@@ -20,6 +20,7 @@ from tests.student_worker.sac_helpers import (
     HIGH,
     LOW,
     OBS_DIM,
+    TINY,
     assert_same_parameters,
     feed,
     parameters,
@@ -219,6 +220,33 @@ def test_interleaved_schedule_runs_one_step_every_train_freq_transitions():
     ran = [agent.observe(obs, agent.act(obs), 0.0, obs, False) for _ in range(30)]
     expected = [int((t + 1) % 3 == 0 and t + 1 >= 8) for t in range(30)]
     assert ran == expected and agent.grad_steps == sum(expected)
+
+
+def test_interleaved_schedule_runs_bursts_of_gradient_steps():
+    # SB3's train_freq / gradient_steps pair (RL Zoo's BipedalWalker-v3: 64 / 64).
+    agent = tiny_agent(update_schedule="interleaved", train_freq=4, gradient_steps=3)
+    obs = np.zeros(OBS_DIM, dtype=np.float32)
+    ran = [agent.observe(obs, agent.act(obs), 0.0, obs, False) for _ in range(20)]
+    expected = [3 if (t + 1) % 4 == 0 and t + 1 >= 8 else 0 for t in range(20)]
+    assert ran == expected and agent.grad_steps == sum(expected)
+
+
+@pytest.mark.parametrize(
+    ("overrides", "message"),
+    [
+        ({"gradient_steps": 0}, "gradient_steps must be >= 1"),
+        ({"gradient_steps": 2, "update_schedule": "episode_end"}, "needs update_schedule"),
+    ],
+)
+def test_bad_gradient_steps_are_refused(overrides, message):
+    with pytest.raises(ValueError, match=message):
+        dataclasses.replace(TINY, **overrides)
+
+
+def test_configs_saved_before_gradient_steps_existed_load_with_one_step():
+    old = TINY.to_dict()
+    del old["gradient_steps"]
+    assert SACConfig.from_dict(old).gradient_steps == 1
 
 
 def test_episode_end_schedule_runs_ceil_length_over_train_freq_steps():

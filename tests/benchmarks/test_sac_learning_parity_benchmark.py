@@ -1,0 +1,64 @@
+"""The parity benchmark's machinery on tiny budgets: curves, report, and exact resume."""
+
+from __future__ import annotations
+
+import json
+from dataclasses import replace
+
+import pytest
+
+from benchmarks import sac_learning_parity as parity
+
+
+def _spec(tmp_path, name: str, variant: str = "ours-fp32") -> parity.RunSpec:
+    stage = parity.smoke(parity.STAGES["walker"])
+    return parity.RunSpec(stage, variant, 0, str(tmp_path / name), str(tmp_path / f"{name}.st"))
+
+
+def test_ours_resumed_after_an_interruption_equals_an_uninterrupted_run(tmp_path, monkeypatch):
+    whole = parity.run(_spec(tmp_path, "whole"))
+    assert whole["done"] and len(whole["evals"]) == 3  # steps 0, 300, 600
+
+    # Interrupt the second run at its third evaluation (after one checkpoint was written).
+    calls = {"n": 0}
+    real_evaluate = parity.evaluate
+
+    def evaluate_then_crash(*args, **kwargs):
+        calls["n"] += 1
+        if calls["n"] == 3:
+            raise KeyboardInterrupt
+        return real_evaluate(*args, **kwargs)
+
+    monkeypatch.setattr(parity, "evaluate", evaluate_then_crash)
+    with pytest.raises(KeyboardInterrupt):
+        parity.run(_spec(tmp_path, "cut"))
+    monkeypatch.setattr(parity, "evaluate", real_evaluate)
+    cut = json.loads((tmp_path / "cut/runs/walker.ours-fp32.s0.json").read_text())
+    assert not cut["done"] and len(cut["evals"]) == 2
+
+    resumed = parity.run(_spec(tmp_path, "cut"))
+    assert resumed["done"] and resumed["resumes"] == 1
+    assert resumed["evals"] == whole["evals"]
+    assert resumed["episodes"] == whole["episodes"]
+    # A finished run is not trained again, and its checkpoint (the buffer) is gone.
+    assert parity.run(_spec(tmp_path, "cut"))["resumes"] == 1
+    assert not (tmp_path / "cut.st" / "walker.ours-fp32.s0").exists()
+
+
+def test_report_tables_every_checkpoint_and_draws_the_curves(tmp_path):
+    stage = replace(parity.smoke(parity.STAGES["pendulum"]), variants=("ours-fp32",))
+    parity.run(parity.RunSpec(stage, "ours-fp32", 0, str(tmp_path), str(tmp_path / "st")))
+    text = parity.report(tmp_path, [stage])
+    assert "| steps | ours-fp32 |" in text
+    assert "| 300 | " in text and "| 600 | " in text
+    assert "AMD" in text or "Intel" in text or "(" in text  # the hardware line
+    assert (tmp_path / "pendulum.png").stat().st_size > 0
+    assert (tmp_path / "summary.md").read_text() == text
+
+
+def test_sb3_reference_runs_and_resumes(tmp_path):
+    pytest.importorskip("stable_baselines3")
+    spec = _spec(tmp_path, "sb3", variant="sb3")
+    result = parity.run(spec)
+    assert result["done"] and result["evals"][0][0] == 0
+    assert result["evals"][-1][0] >= spec.stage.steps
