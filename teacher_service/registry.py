@@ -215,7 +215,8 @@ def _marker(teacher: Teacher) -> tuple[Any, ...]:
     index = getattr(curriculum, "index", None)
     step = getattr(teacher, "step", None)  # the Oracle's position
     if isinstance(fits, list) and (curriculum is None or isinstance(index, int | np.integer)):
-        return ("fits", len(fits), index)
+        # AGAIN-R's end of the expert curriculum changes the mixture without a refit.
+        return ("fits", len(fits), index, getattr(teacher, "in_stopped", False))
     if curriculum is not None and isinstance(index, int | np.integer):
         return ("in", index)
     if isinstance(step, int | np.integer):

@@ -1,6 +1,6 @@
 """Durability of the teacher service: one SQLite file, an event log and snapshots.
 
-What is stored (schema version 2):
+What is stored (schema version 3):
 
 - ``classrooms``: id and spec (JSON: names, low, high, reward_range).
 - ``students``: a never-reused integer key, ids, the teacher spec and the prior it was
@@ -54,9 +54,10 @@ __all__ = [
     "Ticket",
 ]
 
-SCHEMA_VERSION = 2
-"""1: the first layout; 2: adds ``events.request_id`` and the students' ``gmm_backend``
-(a version-1 file is migrated in place when opened)."""
+SCHEMA_VERSION = 3
+"""1: the first layout; 2: adds ``events.request_id`` and the students' ``gmm_backend``;
+3: pins on older students the teacher defaults they ran with before the reference check
+(an older file is migrated in place when opened, one version at a time)."""
 ISSUE = 0
 REPORT = 1
 SYNC_MODES = ("normal", "full")
@@ -260,8 +261,10 @@ class Store:
             self._conn.execute(
                 "INSERT INTO meta VALUES ('schema_version', ?)", (str(SCHEMA_VERSION),)
             )
-        elif int(row[0]) == 1:
-            self._migrate_from_1()
+        elif int(row[0]) in (1, 2):
+            if int(row[0]) == 1:
+                self._migrate_from_1()
+            self._migrate_from_2()
         elif int(row[0]) != SCHEMA_VERSION:
             raise StoreError(
                 f"database {self.path!r} has schema version {row[0]}, "
@@ -290,9 +293,35 @@ class Store:
                         "UPDATE students SET spec = ? WHERE student_key = ?",
                         (json.dumps(spec), key),
                     )
-            conn.execute(
-                "UPDATE meta SET value = ? WHERE key = 'schema_version'", (str(SCHEMA_VERSION),)
-            )
+            conn.execute("UPDATE meta SET value = '2' WHERE key = 'schema_version'")
+            conn.execute("COMMIT")
+        except BaseException:
+            conn.execute("ROLLBACK")
+            raise
+
+    def _migrate_from_2(self) -> None:
+        """Schema 2 -> 3, in one transaction: students created before the teachers were
+        checked against the reference code keep the defaults they ran with (the Oracle's
+        geometry and ``>``, IN's window of 50 and ``>=``, AGAIN-R without the stop rule):
+        each hyperparameter of ``BEFORE_REFERENCE_CHECK`` they did not set is pinned."""
+        from teacher_service.teachers.factory import BEFORE_REFERENCE_CHECK
+
+        conn = self._conn
+        conn.execute("BEGIN IMMEDIATE")
+        try:
+            students = conn.execute("SELECT student_key, spec FROM students").fetchall()
+            for key, spec_json in students:
+                spec = json.loads(spec_json)
+                hyper = spec.setdefault("hyperparameters", {})
+                pins = BEFORE_REFERENCE_CHECK.get(spec["algorithm"], {})
+                missing = {k: v for k, v in pins.items() if k not in hyper}
+                if missing:
+                    hyper.update(missing)
+                    conn.execute(
+                        "UPDATE students SET spec = ? WHERE student_key = ?",
+                        (json.dumps(spec), key),
+                    )
+            conn.execute("UPDATE meta SET value = '3' WHERE key = 'schema_version'")
             conn.execute("COMMIT")
         except BaseException:
             conn.execute("ROLLBACK")

@@ -15,7 +15,14 @@ from teacher_service.teachers.niches import INPoolTeacher, INRewardTeacher, INTi
 from teacher_service.teachers.oracle import OracleTeacher
 from teacher_service.teachers.random_teacher import RandomTeacher
 
-__all__ = ["TEACHERS", "TEACHER_NAMES", "make_teacher", "needs_prior", "teacher_hyperparameters"]
+__all__ = [
+    "BEFORE_REFERENCE_CHECK",
+    "TEACHERS",
+    "TEACHER_NAMES",
+    "make_teacher",
+    "needs_prior",
+    "teacher_hyperparameters",
+]
 
 TEACHERS: dict[str, type[Teacher]] = {
     cls.name: cls
@@ -34,6 +41,20 @@ TEACHERS: dict[str, type[Teacher]] = {
 TEACHER_NAMES: tuple[str, ...] = tuple(TEACHERS)
 
 _COMMON = ("low", "high", "seed", "reward_range", "prior")
+
+BEFORE_REFERENCE_CHECK: dict[str, dict[str, Any]] = {
+    "oracle": {"std": 0.05, "n_steps": 50, "advance_on_tie": False},
+    "in-p": {"reward_window": 50},
+    "in-t": {"reward_window": 50},
+    "in-r": {"reward_window": 50, "advance_on_tie": True},
+    "again-p": {"reward_window": 50},
+    "again-t": {"reward_window": 50},
+    "again-r": {"reward_window": 50, "advance_on_tie": True, "stop_at_end": False},
+}
+"""Per teacher, the hyperparameters whose default changed when the teachers were checked
+against the reference code (docs/reference-fidelity.md), with the value that students
+created before then ran with. The store pins them on such students (schema 2 -> 3) so
+that they continue exactly."""
 
 
 def _teacher_class(name: str) -> type[Teacher]:

@@ -7,7 +7,12 @@ samples them, picking a Gaussian proportionally to LP_kt:
 - IN-P (pool): all Gaussians of C in one mixture, for the whole run.
 - IN-T (time): the current GMM of C advances every ``update_rate`` episodes.
 - IN-R (reward): a FIFO window of the last ``reward_window`` returns of tasks drawn from
-  IN; when full and its mean reaches the current GMM's R entry, advance (and clear it).
+  IN; when it is full and its mean is strictly above the current GMM's R entry, advance
+  (and clear it). The paper gives no window size; the reference experiment scripts
+  (flowersteam/meta-acl ``run.py``, ``--r_list_len`` default 10, passed to ``egt.py``'s
+  ``EGT``) use 10 returns and ``egt.py`` advances on ``mean > R[i]``, so those are the
+  defaults. ``advance_on_tie=True`` advances on ``>=`` instead, as releases before the
+  reference check did (students stored by them keep it).
 
 Pure IN does no random sampling. When the first run found no niche at all (C empty, as
 in many failed short-walker first runs), there is nothing to sample from and the teacher
@@ -42,7 +47,13 @@ class ExpertCurriculum:
     """The IN selection rule over C, shared by pure IN and AGAIN."""
 
     def __init__(
-        self, niches: Niches, variant: str, delta_lp: float, update_rate: int, reward_window: int
+        self,
+        niches: Niches,
+        variant: str,
+        delta_lp: float,
+        update_rate: int,
+        reward_window: int,
+        advance_on_tie: bool = False,
     ) -> None:
         if variant not in VARIANTS:
             raise ValueError(f"IN variant must be one of {VARIANTS}, got {variant!r}")
@@ -55,6 +66,7 @@ class ExpertCurriculum:
         self.delta_lp = float(delta_lp)
         self.update_rate = int(update_rate)
         self.reward_window = int(reward_window)
+        self.advance_on_tie = bool(advance_on_tie)
         self.index = 0
         self.episodes = 0
         self.window: deque[float] = deque(maxlen=self.reward_window)
@@ -83,11 +95,20 @@ class ExpertCurriculum:
         if self.variant == "r" and from_in:
             self.window.append(reward)
             full = len(self.window) == self.reward_window
-            if full and self.index < last and self.window_mean() >= self.threshold():
+            if full and self.index < last and self._passes(self.window_mean()):
                 self.index += 1
                 self.window.clear()
                 return True
         return False
+
+    def _passes(self, mean: float) -> bool:
+        threshold = self.threshold()
+        return mean >= threshold if self.advance_on_tie else mean > threshold
+
+    @property
+    def at_last(self) -> bool:
+        """True when the current GMM is the last one of C (and C is not empty)."""
+        return bool(self.niches.gmms) and self.index == len(self.niches) - 1
 
     def threshold(self) -> float:
         return self.niches.thresholds[self.index] if self.niches.thresholds else float("nan")
@@ -107,11 +128,14 @@ class ExpertCurriculum:
         return {}
 
     def hyperparameters(self) -> dict[str, Any]:
-        return {
+        values: dict[str, Any] = {
             "delta_lp": self.delta_lp,
             "update_rate": self.update_rate,
             "reward_window": self.reward_window,
         }
+        if self.variant == "r":
+            values["advance_on_tie"] = self.advance_on_tie
+        return values
 
     def to_state(self) -> dict[str, Any]:
         return {
@@ -133,6 +157,14 @@ class ExpertCurriculum:
         self.index = index
         self.episodes = int(state["episodes"])
         self.window = deque(window.tolist(), maxlen=self.reward_window)
+
+
+def upgrade_in_hyperparameters(variant: str, saved: dict[str, Any]) -> dict[str, Any]:
+    """An IN part's stored hyperparameters, completed for states saved before
+    ``advance_on_tie`` existed: those advanced on ``>=``."""
+    if variant == "r":
+        return {"advance_on_tie": True, **saved}
+    return saved
 
 
 def _fingerprint(niches: Niches) -> str:
@@ -171,7 +203,7 @@ class InferredNichesTeacher(Teacher):
         prior: dict[str, Any] | None = None,
         delta_lp: float = 0.1,
         update_rate: int = 250,
-        reward_window: int = 50,
+        reward_window: int = 10,
     ) -> None:
         """
         Args:
@@ -179,8 +211,9 @@ class InferredNichesTeacher(Teacher):
             prior: the first run's ``export_prior()`` (required).
             delta_lp: LP threshold delta_LP (0.1, on the normalised scale) of the C filter.
             update_rate: IN-T's episodes per GMM of C (250, the first run's fit rate).
-            reward_window: IN-R's FIFO window size N (50 in the paper; the reference
-                script defaulted to 10).
+            reward_window: IN-R's FIFO window size N. The paper gives none; the
+                reference experiment scripts pass 10 (the class default of 50 is
+                overridden on every run), so 10. Unused by IN-P and IN-T.
         """
         super().__init__(low, high, seed, reward_range)
         niches = load_niches(prior, self, delta_lp)
@@ -213,6 +246,9 @@ class InferredNichesTeacher(Teacher):
     def hyperparameters(self) -> dict[str, Any]:
         return self.curriculum.hyperparameters()
 
+    def upgrade_hyperparameters(self, saved: dict[str, Any]) -> dict[str, Any]:
+        return upgrade_in_hyperparameters(self.variant, saved)
+
     def _state(self) -> dict[str, Any]:
         return {"curriculum": self.curriculum.to_state()}
 
@@ -235,7 +271,29 @@ class INTimeTeacher(InferredNichesTeacher):
 
 
 class INRewardTeacher(InferredNichesTeacher):
-    """IN-R: step through C when recent returns reach the first run's (Alg. 4)."""
+    """IN-R: step through C when recent returns exceed the first run's (Alg. 4)."""
 
     name = "in-r"
     variant = "r"
+
+    def __init__(
+        self,
+        low: Sequence[float] | np.ndarray,
+        high: Sequence[float] | np.ndarray,
+        seed: int,
+        reward_range: Sequence[float] = (-150.0, 350.0),
+        prior: dict[str, Any] | None = None,
+        delta_lp: float = 0.1,
+        update_rate: int = 250,
+        reward_window: int = 10,
+        advance_on_tie: bool = False,
+    ) -> None:
+        """
+        Args:
+            advance_on_tie: also advance when the window mean equals R[i] (``>=``).
+                False (the reference's ``>``); True only for students stored by
+                releases that compared with ``>=``.
+            The others: as for :class:`InferredNichesTeacher`.
+        """
+        super().__init__(low, high, seed, reward_range, prior, delta_lp, update_rate, reward_window)
+        self.curriculum.advance_on_tie = bool(advance_on_tie)

@@ -2,16 +2,29 @@
 
 from __future__ import annotations
 
+from dataclasses import replace
 from typing import Any
 
 import numpy as np
 import pytest
 
 from student_worker.toy import ToyStudent
-from teacher_service.teachers import Teacher, make_teacher
+from teacher_service.teachers import CurriculumState, Teacher, make_teacher
 
 LOW, HIGH = [0.0, 0.0], [3.0, 6.0]
 TOY_REWARDS = (0.0, 1.0)
+
+
+def same_state(a: CurriculumState, b: CurriculumState) -> bool:
+    """Curriculum states equal, NaN (an empty window's mean) equal to NaN."""
+    extras = (sorted(a.extra.items()), sorted(b.extra.items()))
+    keys = [[k for k, _ in e] for e in extras]
+    values = [np.array([v for _, v in e], dtype=np.float64) for e in extras]
+    return (
+        replace(a, extra={}) == replace(b, extra={})
+        and keys[0] == keys[1]
+        and np.array_equal(values[0], values[1], equal_nan=True)
+    )
 
 
 def drive(teacher: Teacher, student: ToyStudent, episodes: int) -> list[np.ndarray]:

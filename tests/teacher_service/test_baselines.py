@@ -18,9 +18,9 @@ def test_oracle_starts_easy_and_steps_toward_hard():
     teacher = make_teacher("oracle", [0, 0], [3, 6], seed=0)
     state = teacher.curriculum_state()
     assert state.gaussians[0].mean == (0.0, 6.0)  # low stumps, wide spacing
-    assert state.in_index == 0 and state.in_length == 51
+    assert state.in_index == 0 and state.in_length == 50
     tasks = np.array([teacher.sample_task() for _ in range(2000)])
-    assert tasks[:, 0].mean() < 0.15 and tasks[:, 1].mean() > 5.7
+    assert tasks[:, 0].mean() < 0.15 and tasks[:, 1].mean() > 5.8
     for _ in range(49):
         teacher.update(teacher.sample_task(), 300.0)
     assert teacher.curriculum_state().in_index == 0  # window not full yet
@@ -32,7 +32,7 @@ def test_oracle_starts_easy_and_steps_toward_hard():
     for _ in range(60 * 50):
         teacher.update(teacher.sample_task(), 300.0)
     state = teacher.curriculum_state()
-    assert state.in_index == 50
+    assert state.in_index == 49
     assert state.gaussians[0].mean == pytest.approx((3.0, 0.0))
 
 

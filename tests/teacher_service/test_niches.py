@@ -43,7 +43,7 @@ def test_in_t_steps_through_c_every_update_rate(prior):
         drive(teacher, ToyStudent(LOW, HIGH, seed=3), 100)
 
 
-def test_in_r_advances_when_window_mean_reaches_threshold(prior):
+def test_in_r_advances_when_window_mean_exceeds_threshold(prior):
     teacher = make_teacher("in-r", LOW, HIGH, 2, TOY_REWARDS, prior=prior, reward_window=10)
     threshold = Prior.from_dict(prior).niches(0.1).thresholds[0]
     below = threshold - 0.05
@@ -51,8 +51,8 @@ def test_in_r_advances_when_window_mean_reaches_threshold(prior):
         teacher.update(teacher.sample_task(), below)
     assert teacher.curriculum_state().in_index == 0
     assert teacher.curriculum_state().extra["window_size"] == 10
-    # Each return of 1.0 replaces a low one; the first k whose window mean reaches R[0]:
-    k = next(k for k in range(1, 11) if (k + (10 - k) * below) / 10 >= threshold)
+    # Each return of 1.0 replaces a low one; the first k whose window mean exceeds R[0]:
+    k = next(k for k in range(1, 11) if (k + (10 - k) * below) / 10 > threshold)
     for _ in range(k - 1):
         teacher.update(teacher.sample_task(), 1.0)
     assert teacher.curriculum_state().in_index == 0

@@ -15,6 +15,7 @@ from teacher_service.errors import AlreadyExistsError, NotFoundError, StoreError
 from teacher_service.models import ClassroomSpec, TeacherSpec
 from teacher_service.registry import Limits, Registry
 from teacher_service.store import Store
+from tests.teacher_service.conftest import same_state
 
 SPEC = ClassroomSpec("room", ("height", "spacing"), (0.0, 0.0), (3.0, 6.0), (0.0, 1.0))
 # Small fits so that refits (and snapshots) happen within a few dozen episodes.
@@ -107,7 +108,9 @@ def test_restart_continues_exactly_as_if_never_stopped(tmp_path: Path, prior: di
         if cut != 40:
             live.close()
     assert got == expected
-    assert curricula(live) == curricula(reference)
+    for live_view, reference_view in zip(curricula(live), curricula(reference), strict=True):
+        assert same_state(live_view[0], reference_view[0])
+        assert live_view[1:] == reference_view[1:]
     live.close()
     reference.close()
 
@@ -304,7 +307,7 @@ def test_a_schema_1_database_is_migrated_and_continues_exactly(tmp_path: Path) -
     migrated.close()
     with sqlite3.connect(db) as conn:
         version = conn.execute("SELECT value FROM meta WHERE key='schema_version'").fetchone()
-    assert version == ("2",)
+    assert version == ("3",)
 
 
 def _continue(db: str, task: Any) -> list[list[float]]:

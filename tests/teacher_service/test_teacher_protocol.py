@@ -13,7 +13,7 @@ from teacher_service.teachers import (
     needs_prior,
     teacher_hyperparameters,
 )
-from tests.teacher_service.conftest import HIGH, LOW, TOY_REWARDS
+from tests.teacher_service.conftest import HIGH, LOW, TOY_REWARDS, same_state
 
 FAST = {"update_rate": 100, "reward_window": 20}  # IN advances within a short test
 
@@ -62,7 +62,7 @@ def test_state_dict_restores_an_identical_future(name, split, prior):
     restored = build(name, prior)
     restored.load_state_dict(saved)
     assert np.array_equal(run(restored, 300, start=split), expected)
-    assert restored.curriculum_state() == original.curriculum_state()
+    assert same_state(restored.curriculum_state(), original.curriculum_state())
 
 
 @pytest.mark.parametrize("name", TEACHER_NAMES)
@@ -153,16 +153,30 @@ def test_paper_defaults_are_named_hyperparameters():
         "em_max_iter": 100,
         "gmm_backend": "numpy",
     }
+    # IN-R: the reference scripts' window of 10 returns, advancing on ">".
     assert teacher_hyperparameters("in-r") == {
         "delta_lp": 0.1,
         "update_rate": 250,
-        "reward_window": 50,
+        "reward_window": 10,
+        "advance_on_tie": False,
     }
     again = teacher_hyperparameters("again-r")
     assert again["rho_low"] == 0.02 and again["delta_lp"] == 0.1 and again["fit_rate"] == 250
+    assert again["reward_window"] == 10 and again["advance_on_tie"] is False
+    assert (again["stop_at_end"], again["stop_after"], again["rho_after_stop"]) == (
+        True,
+        250,
+        0.1,
+    )
+    assert "stop_at_end" not in teacher_hyperparameters("again-t")
     oracle = teacher_hyperparameters("oracle")
-    assert (oracle["std"], oracle["n_steps"], oracle["window"]) == (0.05, 50, 50)
-    assert oracle["reward_threshold"] == 230.0
+    # The reference Oracle: covariance diag(0.05) in task units, 50 means, ">= 230".
+    assert (oracle["variance"], oracle["std"], oracle["n_steps"]) == (0.05, None, 49)
+    assert (oracle["window"], oracle["reward_threshold"], oracle["advance_on_tie"]) == (
+        50,
+        230.0,
+        True,
+    )
     assert set(TEACHER_NAMES) == {
         "random",
         "oracle",
