@@ -217,6 +217,7 @@ def _worker_config(
         test_set=spec.test_set,
         test_tasks=spec.test_tasks,
         num_threads=threads,
+        pretrained=spec.pretrained,
     )
     milestone = spec.half if run.condition.algorithm == FIRST_RUN else None
     return WorkerConfig(

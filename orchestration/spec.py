@@ -152,6 +152,12 @@ class ExperimentSpec:
     """Overrides of :class:`student_worker.sac_config.SACConfig` (walker students)."""
     max_restarts: int = 3
     """How often Ray restarts a dead worker before the run counts as failed."""
+    pretrained: str = ""
+    """Walker: start every run's SAC networks from this pretrained walker instead of a
+    random initialisation: a shipped name (``"walker-default-flat"``, see
+    :mod:`student_worker.pretrain`) or the path of a folder written by ``SACAgent.save``.
+    Second runs "from scratch" start from it too; fine-tuned ones from the first run's
+    K/2 learner. Empty (the default, the paper's setting): fresh networks."""
 
     def __post_init__(self) -> None:
         if not _NAME.match(self.name):
@@ -196,6 +202,8 @@ class ExperimentSpec:
                     check_backend(overrides["gmm_backend"])
                 except ValueError as error:
                     raise ValueError(f"[teacher_hyperparameters.{name}]: {error}") from None
+        if self.pretrained and self.student == "toy":
+            raise ValueError("pretrained is for walker students; the toy has no networks")
         if self.student != "toy" and self.test_set:
             from student_worker.test_sets import TEST_SET_NAMES
 
@@ -285,6 +293,7 @@ def spec_from_dict(data: dict[str, Any]) -> ExperimentSpec:
         toy=toy,
         sac=sac,
         max_restarts=int(data.get("max_restarts", 3)),
+        pretrained=str(data.get("pretrained", "")),
     )
 
 
@@ -319,6 +328,7 @@ def spec_to_dict(spec: ExperimentSpec) -> dict[str, Any]:
         "teacher": spec.teacher,
         "first_run_rho": spec.first_run_rho,
         "max_restarts": spec.max_restarts,
+        "pretrained": spec.pretrained,
         "resources": asdict(spec.resources),
         "teacher_hyperparameters": spec.teacher_hyperparameters,
         "toy": asdict(spec.toy),

@@ -53,6 +53,9 @@ class LearnerSpec:
     test_tasks: int = 0
     """Evaluate on the first ``test_tasks`` tasks of the test set only (0: all of them)."""
     num_threads: int = 1
+    pretrained: str = ""
+    """Walker: a pretrained walker (shipped name or checkpoint folder) the networks start
+    from instead of a random initialisation (see :mod:`student_worker.pretrain`)."""
 
 
 class Learner(Protocol):
@@ -187,11 +190,32 @@ class WalkerLearner:
         self.act_dim = int(np.prod(space.shape or (0,)))
         self.action_low = np.asarray(getattr(space, "low"), dtype=np.float64)  # noqa: B009
         self.action_high = np.asarray(getattr(space, "high"), dtype=np.float64)  # noqa: B009
-        self.agent = SACAgent(
-            self.obs_dim, self.act_dim, self.action_low, self.action_high, self.config, spec.seed
-        )
+        if spec.pretrained:
+            self.agent = self._from_pretrained(spec.pretrained, walker)
+        else:
+            self.agent = SACAgent(
+                self.obs_dim,
+                self.act_dim,
+                self.action_low,
+                self.action_high,
+                self.config,
+                spec.seed,
+            )
         self.episodes = 0
         """Training episodes run: each one's track seed is derived from it (resumable)."""
+
+    def _from_pretrained(self, source: str, walker: str) -> Any:
+        from student_worker.pretrain import resolve_pretrained
+        from student_worker.sac_checkpoint import load_pretrained
+
+        path, trained_on = resolve_pretrained(source)
+        if trained_on is not None and trained_on != walker:
+            raise ValueError(
+                f"pretrained walker {source!r} was trained with the {trained_on} body, "
+                f"this student is walker-{walker}"
+            )
+        # Already a walker: no uniform-random warm-up, as for a fine-tuned second run.
+        return load_pretrained(path, replace(self.config, random_steps=0), seed=self.spec.seed)
 
     def _episode_seed(self) -> int:
         seq = np.random.SeedSequence(self.spec.seed, spawn_key=(1, self.episodes))

@@ -25,7 +25,8 @@ Fine-tuning (:func:`load_pretrained`) starts a *new* run from another run's weig
 the paper's "fine-tune" variants of IN and AGAIN re-use the preliminary run's policy: the
 actor, both critics and the target critics are copied; the replay buffer, the Adam
 moments, the counters (so the ``random_steps`` phase is run again unless the new config
-sets it to 0) and all random streams (from the new seed) start fresh. Fresh Adam moments
+sets it to 0) and all random streams (from the new seed) start fresh; a tuned alpha carries
+over when the new run tunes alpha too (a fixed alpha is the new config's). Fresh Adam moments
 because the new run's data distribution differs; the critics come along because a policy
 without its Q functions would be trained against random critics at first, undoing it.
 """
@@ -124,6 +125,8 @@ def load_pretrained(
 
     ``config`` defaults to the checkpoint's own; its ``hidden_sizes`` must match the
     saved networks. Buffer, optimiser moments, counters and random streams start fresh.
+    When both the checkpoint and ``config`` tune alpha, the learned alpha carries over
+    too: restarting it at ``ent_coef`` would flood a trained policy with entropy bonus.
     """
     path = Path(path)
     state = _read_state(path)
@@ -132,5 +135,14 @@ def load_pretrained(
     agent = SACAgent(
         state["obs_dim"], state["act_dim"], state["action_low"], state["action_high"], config, seed
     )
+    saved_hidden = tuple(SACConfig.from_dict(state["config"]).hidden_sizes)
+    if saved_hidden != tuple(config.hidden_sizes):
+        raise ValueError(
+            f"{path}: the checkpoint's networks are {saved_hidden}, the config asks for "
+            f"hidden_sizes {tuple(config.hidden_sizes)}"
+        )
     agent.load_weights_from_state(state)
+    if agent.log_alpha is not None and state["log_alpha"] is not None:
+        with torch.no_grad():
+            agent.log_alpha.copy_(state["log_alpha"])
     return agent

@@ -59,6 +59,7 @@ def test_seeds_as_count_or_list_and_defaults():
         ({"teacher_hyperparameters": {"again-r": {"gmm_backend": "torch"}}}, "GMM backend"),
         ({"conditions": ["random", "random"]}, "twice"),
         ({"name": "a b"}, "name must be"),
+        ({"pretrained": "walker-default-flat"}, "pretrained is for walker students"),
     ],
 )
 def test_invalid_experiments_name_the_problem(change, message):
