@@ -1,17 +1,25 @@
-"""SAC training speed at the paper's settings, beside Stable-Baselines3's SAC, one CPU thread.
+"""SAC training speed, beside Stable-Baselines3's SAC, one CPU thread.
 
-Both learners train on ``BipedalWalker-v3`` (obs 24, act 4) with the paper's settings:
-(400, 300) ReLU networks, Adam 1e-3, batches of 1000, entropy coefficient 0.005, gamma
-0.99, polyak 0.995 (SB3 ``tau=0.005``), a 2M replay buffer, one gradient step every 10
-environment steps (ours: ``update_schedule="interleaved"``, SB3: ``train_freq=10,
-gradient_steps=1``). Each learner first collects ``--prefill`` uniform-random steps (SB3:
-``learning_starts``), so that every timed step is in the training phase.
+Both learners train on ``BipedalWalker-v3`` (obs 24, act 4) with one of two settings
+(``--settings``, see ``SETTINGS``):
+
+* ``paper``: (400, 300) ReLU networks, Adam 1e-3, batches of 1000, entropy coefficient
+  0.005, gamma 0.99, polyak 0.995 (SB3 ``tau=0.005``), a 2M replay buffer, one gradient
+  step every 10 environment steps (ours: ``update_schedule="interleaved"``, SB3:
+  ``train_freq=10, gradient_steps=1``);
+* ``zoo``: RL Zoo's tuned settings for BipedalWalker-v3, as in
+  ``benchmarks/sac_learning_parity.py``: (400, 300), lr 7.3e-4, batch 256, buffer 300k,
+  gamma 0.98, tau 0.02, 64 gradient steps every 64 env steps, automatic entropy.
+
+Each learner first collects ``--prefill`` uniform-random steps (SB3: ``learning_starts``),
+so that every timed step is in the training phase. The CPU model and whether it has
+native bf16 units are printed with the results (:mod:`student_worker.hardware`).
 
 Two timings per learner:
 
 * *training*: wall time of ``10 * --cycles`` environment steps with their
-  ``--cycles`` gradient steps (acting, env stepping, storing, updating), reported as
-  gradient steps/s and env steps/s;
+  ``--cycles`` gradient steps (acting, env stepping, storing, updating; whole bursts of
+  ``gradient_steps`` for ``zoo``), reported as gradient steps/s and env steps/s;
 * *update only*: ``--cycles`` bare gradient steps (ours ``agent.update()``, SB3
   ``model.train(gradient_steps=1)``), in ms per step.
 
@@ -19,11 +27,11 @@ Measurements are interleaved: each round times every learner once, in an order r
 from round to round. The table reports each learner's best round (the least disturbed by
 neighbours on a shared machine, as ``timeit`` advises) and the ratios of those bests to
 SB3's; the median over rounds of the same-round ratios is printed below it as a check.
-Targets (issue 4): fp32 at least 1.3x SB3's gradient steps/s (aim 1.5x), bf16 at least
-2.5x (aim 4x).
+Targets at the paper's settings: fp32 at least 1.3x SB3's gradient steps/s (aim 1.5x),
+bf16 at least 2.5x (aim 4x).
 
-    python benchmarks/sac_speed.py [--rounds 9] [--cycles 20] [--prefill 2000]
-        [--precisions fp32,bf16] [--no-sb3] [--no-heap-tuning]
+    python benchmarks/sac_speed.py [--settings paper|zoo] [--rounds 9] [--cycles 20]
+        [--prefill 2000] [--precisions fp32,bf16] [--no-sb3] [--no-heap-tuning]
 
 Needs the ``bench`` extra (``pip install stable-baselines3==2.9.2``) for the reference.
 """
@@ -40,6 +48,7 @@ from typing import Any
 
 import gymnasium as gym
 
+from student_worker.hardware import describe
 from student_worker.heap import retain_freed_heap
 from student_worker.sac_config import SACConfig
 from student_worker.sac_loop import agent_for_env, train
@@ -48,6 +57,42 @@ from teacher_service.threads import limit_threads
 ENV_ID = "BipedalWalker-v3"
 REFERENCE = "sb3 fp32"
 TARGETS = {"fp32": (1.3, 1.5), "bf16": (2.5, 4.0)}
+"""(target, aim) per precision, at the paper's settings."""
+
+
+@dataclass(frozen=True)
+class Settings:
+    """The SAC settings both libraries get."""
+
+    describe: str
+    lr: float
+    batch_size: int
+    buffer_size: int
+    gamma: float
+    tau: float
+    train_freq: int
+    gradient_steps: int
+    ent_coef: float | None
+    """Fixed alpha, or None for automatic tuning (from 1, as SB3's ``"auto"``)."""
+    hidden: tuple[int, ...] = (400, 300)
+
+    @property
+    def env_steps_per_grad_step(self) -> float:
+        return self.train_freq / self.gradient_steps
+
+
+SETTINGS = {
+    "paper": Settings(
+        "paper settings (batch 1000, (400, 300), one gradient step per 10 env steps)",
+        lr=1e-3, batch_size=1000, buffer_size=2_000_000, gamma=0.99, tau=0.005,
+        train_freq=10, gradient_steps=1, ent_coef=0.005,
+    ),
+    "zoo": Settings(
+        "RL Zoo settings (batch 256, (400, 300), 64 gradient steps every 64 env steps)",
+        lr=7.3e-4, batch_size=256, buffer_size=300_000, gamma=0.98, tau=0.02,
+        train_freq=64, gradient_steps=64, ent_coef=None,
+    ),
+}  # fmt: skip
 
 
 @dataclass
@@ -61,10 +106,20 @@ class Learner:
     update_s: list[float] = field(default_factory=list)
 
 
-def ours(precision: str, prefill: int, seed: int) -> Learner:
+def ours(settings: Settings, precision: str, prefill: int, seed: int) -> Learner:
     config = SACConfig(
+        hidden_sizes=settings.hidden,
+        lr=settings.lr,
+        batch_size=settings.batch_size,
+        buffer_size=settings.buffer_size,
+        gamma=settings.gamma,
+        polyak=1.0 - settings.tau,
+        ent_coef=settings.ent_coef or 1.0,
+        auto_entropy=settings.ent_coef is None,
         precision=precision,  # type: ignore[arg-type]
         update_schedule="interleaved",
+        train_freq=settings.train_freq,
+        gradient_steps=settings.gradient_steps,
         random_steps=prefill,
         update_after=prefill,
     )
@@ -83,23 +138,23 @@ def ours(precision: str, prefill: int, seed: int) -> Learner:
     return Learner(f"ours {precision}", run_training, run_updates)
 
 
-def sb3(prefill: int, seed: int) -> Learner:
+def sb3(settings: Settings, prefill: int, seed: int) -> Learner:
     import torch
     from stable_baselines3 import SAC
 
     model = SAC(
         "MlpPolicy",
         gym.make(ENV_ID),
-        learning_rate=1e-3,
-        buffer_size=2_000_000,
+        learning_rate=settings.lr,
+        buffer_size=settings.buffer_size,
         learning_starts=prefill,
-        batch_size=1000,
-        tau=0.005,
-        gamma=0.99,
-        train_freq=10,
-        gradient_steps=1,
-        ent_coef=0.005,
-        policy_kwargs={"net_arch": [400, 300]},
+        batch_size=settings.batch_size,
+        tau=settings.tau,
+        gamma=settings.gamma,
+        train_freq=settings.train_freq,
+        gradient_steps=settings.gradient_steps,
+        ent_coef="auto" if settings.ent_coef is None else settings.ent_coef,
+        policy_kwargs={"net_arch": list(settings.hidden)},
         device="cpu",
         seed=seed,
         verbose=0,
@@ -111,7 +166,7 @@ def sb3(prefill: int, seed: int) -> Learner:
         model.learn(total_timesteps=steps, reset_num_timesteps=False)
 
     def run_updates(n: int) -> None:
-        model.train(gradient_steps=n, batch_size=1000)
+        model.train(gradient_steps=n, batch_size=settings.batch_size)
 
     return Learner(REFERENCE, run_training, run_updates)
 
@@ -137,8 +192,11 @@ def env_step_rate(steps: int, seed: int) -> float:
 
 def main(argv: list[str] | None = None) -> int:
     parser = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
+    parser.add_argument("--settings", choices=sorted(SETTINGS), default="paper")
     parser.add_argument("--rounds", type=int, default=9)
-    parser.add_argument("--cycles", type=int, default=20, help="gradient steps per timing")
+    parser.add_argument(
+        "--cycles", type=int, default=None, help="gradient steps per timing (paper 20, zoo 64)"
+    )
     parser.add_argument("--prefill", type=int, default=2000)
     parser.add_argument("--precisions", default="fp32,bf16")
     parser.add_argument("--seed", type=int, default=0)
@@ -146,11 +204,16 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--no-heap-tuning", action="store_true")
     args = parser.parse_args(argv)
 
+    settings = SETTINGS[args.settings]
+    burst = settings.gradient_steps
+    # Whole bursts: a timing of fewer env steps than train_freq might hold no update.
+    cycles = burst * max(1, round((args.cycles or 20) / burst)) if burst > 1 else args.cycles or 20
+    env_steps = round(cycles * settings.env_steps_per_grad_step)
     limit_threads(1)
     heap = False if args.no_heap_tuning else retain_freed_heap()
-    learners = [ours(p, args.prefill, args.seed) for p in args.precisions.split(",")]
+    learners = [ours(settings, p, args.prefill, args.seed) for p in args.precisions.split(",")]
     if not args.no_sb3:
-        learners.append(sb3(args.prefill, args.seed))
+        learners.append(sb3(settings, args.prefill, args.seed))
     for learner in learners:  # warm-up: first-touch allocations, lazy init
         learner.run_training(50)
         learner.run_updates(3)
@@ -160,8 +223,8 @@ def main(argv: list[str] | None = None) -> int:
     for r in range(args.rounds):
         order = learners[r % len(learners) :] + learners[: r % len(learners)]
         for learner in order:
-            learner.training_s.append(_timed(learner.run_training, 10 * args.cycles))
-            learner.update_s.append(_timed(learner.run_updates, args.cycles))
+            learner.training_s.append(_timed(learner.run_training, env_steps))
+            learner.update_s.append(_timed(learner.run_updates, cycles))
         ref = next((x for x in learners if x.label == REFERENCE), None)
         for learner in learners:
             if ref is not None:
@@ -172,9 +235,8 @@ def main(argv: list[str] | None = None) -> int:
     env_rate = env_step_rate(3000, args.seed)
     ref = next((x for x in learners if x.label == REFERENCE), None)
     print(
-        f"\nSAC on {ENV_ID}, paper settings (batch 1000, (400, 300), one gradient step per 10 "
-        f"env steps), 1 thread; best of {args.rounds} rounds x {args.cycles} gradient steps; "
-        f"glibc heap retained: {heap}\n"
+        f"\nSAC on {ENV_ID}, {settings.describe}, 1 thread; best of {args.rounds} rounds x "
+        f"{cycles} gradient steps; glibc heap retained: {heap}\nCPU: {describe()}\n"
     )
     header = (
         f"| {'learner':<9} | grad steps/s | env steps/s | update ms | "
@@ -191,8 +253,8 @@ def main(argv: list[str] | None = None) -> int:
             t_ratio = f"{best_ratio[x.label]:.2f}"
             u_ratio = f"{min(ref.update_s) / update_s:.2f}"
         print(
-            f"| {x.label:<9} | {args.cycles / train_s:12.1f} | {10 * args.cycles / train_s:11.0f} "
-            f"| {1e3 * update_s / args.cycles:9.2f} | {t_ratio:>16} | {u_ratio:>14} |"
+            f"| {x.label:<9} | {cycles / train_s:12.1f} | {env_steps / train_s:11.0f} "
+            f"| {1e3 * update_s / cycles:9.2f} | {t_ratio:>16} | {u_ratio:>14} |"
         )
     print(f"\n{ENV_ID} alone, random actions: {env_rate:.0f} env steps/s")
     if ref is None:
@@ -206,7 +268,7 @@ def main(argv: list[str] | None = None) -> int:
             )
     for x in learners:
         precision = x.label.split()[-1]
-        if x is ref or precision not in TARGETS:
+        if x is ref or precision not in TARGETS or args.settings != "paper":
             continue
         need, aim = TARGETS[precision]
         got = best_ratio[x.label]

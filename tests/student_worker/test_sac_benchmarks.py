@@ -18,6 +18,13 @@ def test_sac_speed_prints_its_table(capsys):
     assert "| ours bf16 |" in out and "env steps/s" in out
 
 
+def test_sac_speed_times_whole_bursts_at_zoo_settings(capsys):
+    args = ["--settings", "zoo", "--no-sb3", "--rounds", "1", "--cycles", "10"]
+    assert sac_speed.main([*args, "--prefill", "300", "--precisions", "fp32"]) == 0
+    out = capsys.readouterr().out
+    assert "RL Zoo settings" in out and "x 64 gradient steps" in out and "CPU: " in out
+
+
 @pytest.mark.slow
 def test_walker_learning_writes_curves(tmp_path):
     args = ["--steps", "1100", "--eval-every", "550", "--eval-episodes", "1", "--seeds", "0"]
