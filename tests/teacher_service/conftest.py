@@ -15,6 +15,31 @@ LOW, HIGH = [0.0, 0.0], [3.0, 6.0]
 TOY_REWARDS = (0.0, 1.0)
 
 
+def handmade_prior(
+    thresholds: list[float], reward_range: tuple[float, float] = TOY_REWARDS
+) -> dict[str, Any]:
+    """A prior whose C is one Gaussian (ALP 0.5, near (1, 3)) per entry of ``thresholds``
+    (its R), so that tests control IN-R's thresholds exactly."""
+    from teacher_service.teachers.gaussians import ALPMixture
+    from teacher_service.teachers.prior import Prior, PriorGMM
+    from teacher_service.teachers.task_space import RewardRange, TaskSpace
+
+    gmms = tuple(
+        PriorGMM(
+            250 * (t + 1),
+            ALPMixture(
+                np.array([1.0]),
+                np.array([[1.0 + 0.1 * t, 3.0, 0.5]]),
+                np.array([np.diag([0.04, 0.09, 0.01])]),
+            ),
+            threshold,
+        )
+        for t, threshold in enumerate(thresholds)
+    )
+    space = TaskSpace.from_bounds(LOW, HIGH)
+    return Prior(space, RewardRange.from_pair(reward_range), gmms, 250 * len(gmms)).to_dict()
+
+
 def same_state(a: CurriculumState, b: CurriculumState) -> bool:
     """Curriculum states equal, NaN (an empty window's mean) equal to NaN."""
     extras = (sorted(a.extra.items()), sorted(b.extra.items()))

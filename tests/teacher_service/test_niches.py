@@ -7,7 +7,7 @@ import pytest
 
 from student_worker.toy import ToyStudent
 from teacher_service.teachers import Prior, make_teacher
-from tests.teacher_service.conftest import HIGH, LOW, TOY_REWARDS, drive
+from tests.teacher_service.conftest import HIGH, LOW, TOY_REWARDS, drive, handmade_prior
 
 
 def test_delta_lp_filter_builds_c_and_r(prior):
@@ -61,6 +61,53 @@ def test_in_r_advances_when_window_mean_exceeds_threshold(prior):
     assert state.in_index == 1
     assert state.extra["window_size"] == 0  # cleared on advance
     assert state.extra["threshold"] == Prior.from_dict(prior).niches(0.1).thresholds[1]
+
+
+def test_in_r_window_of_10_advances_only_strictly_above_the_threshold():
+    """The reference scripts pass a window of 10 returns (run.py --r_list_len) and EGT
+    advances on ``mean > R[i]``: 10 returns equal to R[0] do not advance, an 11th above
+    it does."""
+    teacher = make_teacher("in-r", LOW, HIGH, 2, TOY_REWARDS, prior=handmade_prior([0.5] * 3))
+    for _ in range(10):
+        teacher.update(teacher.sample_task(), 0.5)
+    state = teacher.curriculum_state()
+    assert state.in_index == 0 and state.extra["window_size"] == 10  # full, mean == 0.5
+    teacher.update(teacher.sample_task(), 0.6)  # (9 x 0.5 + 0.6) / 10 = 0.51 > 0.5
+    assert teacher.curriculum_state().in_index == 1
+    assert teacher.curriculum_state().extra["window_size"] == 0
+
+
+def test_in_r_advance_on_tie_keeps_the_earlier_rule():
+    teacher = make_teacher(
+        "in-r", LOW, HIGH, 2, TOY_REWARDS, prior=handmade_prior([0.5] * 3), advance_on_tie=True
+    )
+    for _ in range(10):
+        teacher.update(teacher.sample_task(), 0.5)
+    assert teacher.curriculum_state().in_index == 1
+
+
+def test_in_r_states_saved_before_advance_on_tie_load_with_ties_advancing():
+    """An IN-R state of an earlier release has no ``advance_on_tie``: it advanced on
+    ``>=``, so it loads into a teacher built that way and continues exactly, and a
+    teacher with today's ``>`` refuses it instead of changing its course."""
+    prior = handmade_prior([0.5] * 4)
+    old = {"reward_window": 50, "advance_on_tie": True}
+    original = make_teacher("in-r", LOW, HIGH, 2, TOY_REWARDS, prior=prior, **old)
+    for _ in range(30):
+        original.update(original.sample_task(), 0.5)
+    state = original.state_dict()
+    del state["hyperparameters"]["advance_on_tie"]
+    restored = make_teacher("in-r", LOW, HIGH, 2, TOY_REWARDS, prior=prior, **old)
+    restored.load_state_dict(state)
+    for _ in range(40):  # the window fills at 50 with a mean of exactly 0.5: both advance
+        task = original.sample_task()
+        assert np.array_equal(restored.sample_task(), task)
+        original.update(task, 0.5)
+        restored.update(task, 0.5)
+    assert restored.curriculum_state().in_index == original.curriculum_state().in_index == 1
+    strict = make_teacher("in-r", LOW, HIGH, 2, TOY_REWARDS, prior=prior, reward_window=50)
+    with pytest.raises(ValueError, match="hyperparameters"):
+        strict.load_state_dict(state)
 
 
 def test_in_teachers_need_a_compatible_prior(prior):

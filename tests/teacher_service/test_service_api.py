@@ -143,6 +143,37 @@ def test_watch_streams_every_refit(service: tuple[TeacherServer, TeacherClient])
     assert seen == [0, 1, 2]
 
 
+def test_curriculum_state_shows_the_end_of_again_r_expert_curriculum(
+    service: tuple[TeacherServer, TeacherClient],
+) -> None:
+    """GetCurriculumState shows AGAIN-R's stop (extra ``in_stopped``, the live Gaussians
+    alone, 10% random) and the report that caused it says the curriculum changed."""
+    from tests.teacher_service.conftest import handmade_prior
+
+    _, client = service
+    prior = handmade_prior([0.5])  # one GMM: IN-R is on its last from the start
+    hyper = {**FAST, "stop_after": 5}
+    client.add_student("room", "a", "again-r", seed=4, hyperparameters=hyper, prior=prior)
+    assert client.get_student("room", "a").teacher.hyperparameters["stop_at_end"] is True
+    local = make_teacher("again-r", [0, 0], [3, 6], 4, (0, 1), prior=prior, **hyper)
+    changed = []
+    with client.episodes("room", "a") as stream:
+        task = stream.first()
+        for _ in range(30):
+            expected = local.sample_task()
+            np.testing.assert_array_equal(task.values, expected)
+            local.update(expected, reward_of(expected))
+            task = stream.report(task.task_id, reward_of(task.values))
+            assert stream.last is not None
+            changed.append(stream.last.curriculum_changed)
+    assert [i + 1 for i, c in enumerate(changed) if c] == [20, 25]  # the fit, the stop
+    view = client.curriculum("room", "a")
+    assert view.state.extra["in_stopped"] == 1.0 and view.state.extra["episodes_at_end"] == 5
+    assert view.state.random_ratio == 0.1
+    assert {g.source for g in view.state.gaussians} == {"alp-gmm"}
+    assert view.state == local.curriculum_state()
+
+
 def test_health_and_reflection(service: tuple[TeacherServer, TeacherClient]) -> None:
     server, client = service
     assert client.health() == "SERVING"

@@ -390,3 +390,97 @@ def test_a_lazy_registry_lists_deletes_and_isolates_a_broken_student(tmp_path: P
     fresh = lazy.add_student("room", "c", TeacherSpec("random", 5))
     assert fresh.tasks_issued == 0
     lazy.close()
+
+
+def test_a_schema_2_database_pins_the_earlier_teacher_defaults(tmp_path: Path) -> None:
+    """Students of a release before the reference check (schema 2) ran the Oracle with a
+    unit-box std, 51 positions and ">", IN-R with a window of 50 and ">=", AGAIN-R without
+    its stop rule. After the migration they continue exactly as that release would."""
+    from teacher_service.teachers import decode_state, encode_state
+    from teacher_service.teachers.factory import BEFORE_REFERENCE_CHECK
+    from tests.teacher_service.conftest import handmade_prior
+
+    prior = handmade_prior([0.5, 0.5])
+    students = {
+        "oracle": ("oracle", {"window": 5, "reward_threshold": 0.4}, None),
+        "inr": ("in-r", {"update_rate": 10}, prior),
+        "againr": ("again-r", dict(FAST_ALP_GMM), prior),
+        "againt": ("again-t", {"update_rate": 15, **FAST_ALP_GMM}, prior),
+    }
+    db = str(tmp_path / "old.db")
+    registry = Registry(Store(db), Limits(snapshot_every=25))
+    registry.create_classroom(SPEC)
+    for sid, (algorithm, hyper, with_prior) in students.items():
+        pinned = {**hyper, **BEFORE_REFERENCE_CHECK[algorithm]}
+        registry.add_student("room", sid, TeacherSpec(algorithm, 3, pinned), prior=with_prior)
+    tasks = {sid: registry.sample_task("room", sid) for sid in students}
+    for _ in range(300):  # past where a stop rule would have ended AGAIN-R's curriculum
+        for sid in students:
+            reward = 0.5 if sid == "inr" else reward_of(tasks[sid].values)  # IN-R: ties
+            ack = registry.report_episode("room", sid, tasks[sid].task_id, reward, None, True)
+            assert ack.next is not None
+            tasks[sid] = ack.next
+    registry.close()
+    expected = _continue_all(db, tasks)
+    # Rewrite the file as the earlier release wrote it: no pins, no new state keys.
+    new_hyper = ("variance", "advance_on_tie", "stop_at_end", "stop_after", "rho_after_stop")
+    with sqlite3.connect(db) as conn:
+        conn.execute("UPDATE meta SET value = '2' WHERE key = 'schema_version'")
+        for key, spec_json in conn.execute("SELECT student_key, spec FROM students").fetchall():
+            spec = json.loads(spec_json)
+            spec["hyperparameters"] = students[_sid_of(conn, key)][1]
+            conn.execute(
+                "UPDATE students SET spec = ? WHERE student_key = ?", (json.dumps(spec), key)
+            )
+        for key, blob in conn.execute("SELECT student_key, state FROM snapshots").fetchall():
+            state = decode_state(blob)
+            for name in new_hyper:
+                state["teacher"]["hyperparameters"].pop(name, None)
+            state["teacher"]["teacher"].pop("episodes_at_end", None)
+            state["teacher"]["teacher"].pop("in_stopped", None)
+            conn.execute(
+                "UPDATE snapshots SET state = ? WHERE student_key = ?", (encode_state(state), key)
+            )
+    assert _continue_all(db, tasks) == expected
+    migrated = Registry(Store(db))
+    for sid, (algorithm, _, _) in students.items():
+        shown = migrated.get_student("room", sid).teacher.hyperparameters
+        for name, value in BEFORE_REFERENCE_CHECK[algorithm].items():
+            assert shown[name] == value
+    view = migrated.curriculum("room", "againr")
+    assert "in" in {g.source for g in view.state.gaussians}  # never stopped
+    assert migrated.curriculum("room", "oracle").state.in_length == 51
+    migrated.close()
+    with sqlite3.connect(db) as conn:
+        version = conn.execute("SELECT value FROM meta WHERE key='schema_version'").fetchone()
+        assert conn.execute("SELECT COUNT(*) FROM snapshots").fetchone()[0] == len(students)
+    assert version == ("3",)
+
+
+def _sid_of(conn: sqlite3.Connection, key: int) -> str:
+    row = conn.execute("SELECT student_id FROM students WHERE student_key = ?", (key,))
+    return str(row.fetchone()[0])
+
+
+def _continue_all(db: str, tasks: dict[str, Any]) -> dict[str, list[list[float]]]:
+    """Copy ``db``, reopen the copy, run 60 more episodes per student; their tasks."""
+    import shutil
+
+    copy = db + ".copy"
+    for suffix in ("", "-wal", "-shm"):
+        if Path(db + suffix).exists():
+            shutil.copy(db + suffix, copy + suffix)
+    registry = Registry(Store(copy))
+    seen: dict[str, list[list[float]]] = {sid: [] for sid in tasks}
+    current = dict(tasks)
+    for _ in range(60):
+        for sid in tasks:
+            reward = 0.5 if sid == "inr" else reward_of(current[sid].values)
+            ack = registry.report_episode("room", sid, current[sid].task_id, reward, None, True)
+            assert ack.next is not None
+            current[sid] = ack.next
+            seen[sid].append(current[sid].values.tolist())
+    registry.close()
+    for suffix in ("", "-wal", "-shm"):
+        Path(copy + suffix).unlink(missing_ok=True)
+    return seen
