@@ -9,6 +9,17 @@ from a Gaussian picked proportionally to its learning progress.
 
 Each fit is book-kept (weights, means, covariances, episode count) so that the run can
 be distilled into a prior for IN/AGAIN (:mod:`prior`).
+
+Fit seeding follows the reference (flowersteam/teachDeepRL and meta-acl,
+``teachers/algos/alp_gmm.py``): it builds its nine ``GaussianMixture`` objects once with
+``random_state`` = the teacher's seed and refits the same objects, and scikit-learn
+turns an integer ``random_state`` into a fresh ``RandomState(seed)`` at every ``fit``,
+so every refit (and every k) starts from the same random stream, and fitting draws
+nothing from the stream that samples tasks. Here every refit gets :attr:`fit_seed`
+(the teacher's seed, reduced below 2**32); see :mod:`gmm_fit`. Teachers restored from a
+state of an earlier release (no ``fit_seed`` in it) keep that release's rule, a fresh
+seed drawn from the task RNG per refit and the earlier numpy arithmetic, so that they
+continue exactly as they were created.
 """
 
 from __future__ import annotations
@@ -24,10 +35,13 @@ from teacher_service.teachers.gaussians import ALPMixture
 from teacher_service.teachers.gmm_fit import Fitter, GMMFitJob, check_backend, fit_in_process
 from teacher_service.teachers.prior import Prior, PriorGMM
 
-__all__ = ["LEGACY_GMM_BACKEND", "ALPGMMTeacher"]
+__all__ = ["FIT_SEED_MODULUS", "LEGACY_GMM_BACKEND", "ALPGMMTeacher"]
 
 LEGACY_GMM_BACKEND = "sklearn"
 """The refit backend of teachers stored before ``gmm_backend`` existed (schema 1)."""
+
+FIT_SEED_MODULUS = 2**32
+"""Fit seeds are ``random_state`` values: scikit-learn's RandomState takes 0..2**32 - 1."""
 
 # R_raw: mean return of the last episodes run under each GMM (AGAIN appendix B, Eq. 5).
 PRIOR_REWARD_WINDOW = 50
@@ -55,7 +69,7 @@ class ALPGMMTeacher(Teacher):
         """
         Args:
             low, high: corners of the task box.
-            seed: the run's seed; the fits' seeds are drawn from it.
+            seed: the run's seed; every refit is seeded with it (as the reference).
             reward_range: returns mapped to [0, 1] (clipped) before computing ALP.
             rho: probability of a uniformly random task (rho_high = 10% in the AGAIN
                 paper's first run; the 2019 ALP-GMM default was 20%).
@@ -95,6 +109,9 @@ class ALPGMMTeacher(Teacher):
         """Every fit so far: (episode count at the fit, mixture)."""
         self.fitter: Fitter = fit_in_process
         """Where refits run (not part of the state: the result is the same anywhere)."""
+        self.fit_seed: int | None = self.seed % FIT_SEED_MODULUS
+        """The ``random_state`` of every refit; None for a teacher restored from an
+        earlier release's state, which draws one per refit from its RNG (legacy)."""
 
     @property
     def mixture(self) -> ALPMixture | None:
@@ -121,13 +138,18 @@ class ALPGMMTeacher(Teacher):
         window = np.column_stack(
             [self.history.tasks[-self.fit_rate :], self.history.alps[-self.fit_rate :]]
         )
+        if self.fit_seed is None:  # restored from an earlier release: as it was created
+            seed, legacy = int(self._rng.integers(2**31 - 1)), True
+        else:
+            seed, legacy = self.fit_seed, False
         job = GMMFitJob(
             window=window,
-            seed=int(self._rng.integers(2**31 - 1)),
+            seed=seed,
             min_components=self.min_components,
             max_components=self.max_components,
             max_iter=self.em_max_iter,
             backend=self.gmm_backend,
+            legacy=legacy,
         )
         self.fits.append((len(self.history), self.fitter(job)))
 
@@ -178,11 +200,14 @@ class ALPGMMTeacher(Teacher):
         return {"gmm_backend": LEGACY_GMM_BACKEND, **saved}
 
     def _state(self) -> dict[str, Any]:
-        return {
+        state: dict[str, Any] = {
             "history": self.history.to_state(),
             "fit_episodes": np.array([episode for episode, _ in self.fits], dtype=np.int64),
             "fits": [mixture.to_state() for _, mixture in self.fits],
         }
+        if self.fit_seed is not None:  # absent: the legacy per-refit seeds
+            state["fit_seed"] = self.fit_seed
+        return state
 
     def _restore(self, state: dict[str, Any]) -> None:
         episodes = np.asarray(state["fit_episodes"], dtype=np.int64).reshape(-1)
@@ -190,5 +215,13 @@ class ALPGMMTeacher(Teacher):
         if episodes.size != len(fits):
             raise ValueError("fit_episodes and fits differ in length")
         history = ALPHistory.from_state(self.space.dim, state["history"])
+        # States written before fit_seed existed refitted with a seed drawn per refit.
+        fit_seed = state.get("fit_seed")
+        if fit_seed is not None:
+            valid = isinstance(fit_seed, int | np.integer) and not isinstance(fit_seed, bool)
+            if not valid or not 0 <= fit_seed < FIT_SEED_MODULUS:
+                raise ValueError(f"fit_seed must be an integer in [0, 2**32), got {fit_seed!r}")
+            fit_seed = int(fit_seed)
         self.history = history
         self.fits = list(zip((int(e) for e in episodes), fits, strict=True))
+        self.fit_seed = fit_seed

@@ -9,17 +9,28 @@ where it runs changes nothing in the results.
 
 Two backends run the same algorithm (ALP-GMM, Portelas et al. 2019; AGAIN appendix A):
 fit full-covariance Gaussian mixtures with k = ``min_components``..``max_components``
-(one EM initialisation each, seeded) and keep the one with the lowest AIC.
+(one EM initialisation each) and keep the one with the lowest AIC.
 
-- ``"sklearn"``: one scikit-learn ``GaussianMixture`` per k, as the reference
-  implementation did. Kept for reference-faithful runs and comparisons.
-- ``"numpy"`` (the default): :func:`fit_mixtures`, the same algorithm with
-  scikit-learn's defaults (k-means++ seeding and Lloyd iterations for the initial
-  responsibilities, ``reg_covar`` = 1e-6, ``tol`` = 1e-3 on the mean per-sample
-  log-likelihood), batched over every k at once. On a 250-row window the cost of a refit
-  is dominated by per-call overhead, not arithmetic, so doing the nine fits as one set
-  of array operations is several times faster. Random streams differ from
-  scikit-learn's, so the two backends reach the same kind of fit, not the same numbers.
+- ``"sklearn"``: one scikit-learn ``GaussianMixture(random_state=seed)`` per k, as the
+  reference implementation did.
+- ``"numpy"`` (the default): :func:`fit_mixtures`, the same computation batched over
+  every k at once. On a 250-row window the cost of a refit is dominated by per-call
+  overhead, not arithmetic, so doing the nine fits as one set of array operations is
+  several times faster.
+
+The numpy backend reproduces scikit-learn's fit, random stream included: every k draws
+its k-means++ seeding from its own ``numpy.random.RandomState(seed)``, in scikit-learn's
+order, so from one seed both backends start every k from the same centres and take the
+same EM steps (they differ by floating-point round-off only). That matters beyond
+reproducibility: with one stream per k, the nine fits of a refit share their first
+centre and their first candidates; with nine independent streams (what this backend did
+before) the lowest AIC is a minimum over nine independent draws, which lands lower and
+picks other mixtures, so the distribution of fits, and of everything the teachers
+derive from them, was not scikit-learn's (docs/gmm-backends.md has the measurements).
+
+``legacy=True`` runs the numpy backend of the earlier release (a ``SeedSequence([seed,
+k])`` stream per k, its empty-cluster and empty-component arithmetic), bit for bit; only
+teachers restored from states of that release use it, so that they continue exactly.
 """
 
 from __future__ import annotations
@@ -52,8 +63,8 @@ EM_TOL = 1e-3
 KMEANS_MAX_ITER = 300
 KMEANS_TOL = 1e-4
 # Added to every component's mass so that an empty component divides by a tiny number
-# instead of zero, as in scikit-learn: its weight becomes ~1e-17 and its covariance
-# reg_covar * I and its mean the origin; it explains no point and stays empty.
+# instead of zero, as in scikit-learn: its weight becomes ~1e-17, its mean the origin and
+# its covariance reg_covar * I; it explains no point and stays empty.
 _MASS_FLOOR = 10 * np.finfo(np.float64).eps
 # Covariances that fail to factorise get their diagonal raised by reg_covar * 10**j,
 # j = 1.._MAX_JITTER_STEPS, before the last resort (see _factorise).
@@ -76,13 +87,17 @@ class GMMFitJob:
     window: np.ndarray
     """The fitting window, shape (n, dim + 1): tasks with their ALP as last column."""
     seed: int
-    """Seeds the single EM initialisation of every k (drawn from the teacher's RNG)."""
+    """The ``random_state`` of every k's fit, 0 <= seed < 2**32. ALP-GMM passes the same
+    seed at every refit, as the reference did (see :mod:`alp_gmm`)."""
     min_components: int
     max_components: int
     max_iter: int
     """EM iterations per fit."""
     backend: str = "numpy"
     """``"numpy"`` (batched, the default) or ``"sklearn"`` (the reference's library)."""
+    legacy: bool = False
+    """Run the earlier release's numpy backend (see the module docstring); teachers
+    restored from that release's states set it. The sklearn backend ignores it."""
 
     def __post_init__(self) -> None:
         check_backend(self.backend)
@@ -95,6 +110,7 @@ class GMMFitJob:
             range(self.min_components, self.max_components + 1),
             seed=self.seed,
             max_iter=self.max_iter,
+            legacy=self.legacy,
         )
         best = fit.best
         return ALPMixture(fit.weights[best], fit.means[best], fit.covariances[best])
@@ -205,16 +221,21 @@ def fit_mixtures(
     max_iter: int = 100,
     tol: float = EM_TOL,
     reg_covar: float = REG_COVAR,
+    legacy: bool = False,
 ) -> BatchedFit:
     """Fit one full-covariance GMM per k in ``components`` on ``window``, all at once.
 
     Each k is the algorithm of ALP-GMM's refit (Portelas et al. 2019; AGAIN appendix A,
-    Alg. 1) with scikit-learn's defaults: k-means (k-means++ seeding, Lloyd iterations, one
-    init) gives one-hot responsibilities, then EM with ``reg_covar`` on the covariance
-    diagonals until the mean per-sample log-likelihood moves less than ``tol`` or after
-    ``max_iter`` iterations. Models that converge are frozen while the others go on, and
-    each k draws from its own stream (``SeedSequence([seed, k])``), so every model is what
-    fitting that k alone would give: batching does not couple them.
+    Alg. 1) as scikit-learn's ``GaussianMixture(k, random_state=seed).fit(window)`` runs
+    it: k-means (greedy k-means++ seeding, Lloyd iterations, one init) gives one-hot
+    responsibilities, then EM with ``reg_covar`` on the covariance diagonals until the
+    mean per-sample log-likelihood moves less than ``tol`` or after ``max_iter``
+    iterations; the result is the last M-step's parameters (one init, so scikit-learn's
+    "best of n_init" is that one, converged or not). Every k seeds from its own
+    ``RandomState(seed)``, as scikit-learn does, so each model is what fitting that k
+    alone would give (batching couples nothing) and what scikit-learn gives up to
+    round-off. Models that converge are frozen while the others go on. ``legacy``: the
+    earlier release's arithmetic and streams (see the module docstring).
     """
     ks = tuple(int(k) for k in components)
     if not ks or min(ks) < 1:
@@ -228,12 +249,15 @@ def fit_mixtures(
     # accurate whatever the task box's offset.
     centre = data.mean(axis=0)
     x = data - centre
-    labels = _kmeans(x, layout, seed)
+    labels = _kmeans(x, layout, seed, legacy)
     n, d = x.shape
     features = _features(x)
     resp = np.zeros((layout.model_of.size, n))
     resp[layout.starts[:, None] + labels, np.arange(n)] = 1.0
-    params = _m_step(features, resp, layout, -centre, reg_covar)
+    # scikit-learn's initial weights are the masses / n (its _initialize), not / their sum.
+    params = _m_step(
+        features, resp, layout, -centre, reg_covar, legacy, total=None if legacy else n
+    )
 
     models = np.arange(len(ks))
     lower_bound = np.full(len(ks), -np.inf)
@@ -248,7 +272,7 @@ def fit_mixtures(
             sub = _Layout.of(layout.ks[active])
             comps = layout.components_of(active)
         log_norm, resp = _e_step(features, params.terms[comps], sub)
-        new = _m_step(features, resp, sub, -centre, reg_covar)
+        new = _m_step(features, resp, sub, -centre, reg_covar, legacy)
         params.update(comps, new)
         bound = log_norm.mean(axis=1)
         converged[active] = np.abs(bound - lower_bound[active]) < tol
@@ -289,36 +313,65 @@ def _check_window(window: np.ndarray, max_k: int) -> np.ndarray:
 # ---- k-means: the initial responsibilities -------------------------------------------
 
 
-def _kmeans(x: np.ndarray, layout: _Layout, seed: int) -> np.ndarray:
+def _kmeans(x: np.ndarray, layout: _Layout, seed: int, legacy: bool = False) -> np.ndarray:
     """Final k-means labels (M, n) of every model: k-means++ then Lloyd, one init each."""
-    centres = _kmeans_plus_plus(x, layout.ks, seed)
-    return _lloyd(x, centres, layout.ks)
+    centres = _kmeans_plus_plus(x, layout.ks, seed, legacy)
+    return _lloyd(x, centres, layout.ks, legacy)
 
 
-def _kmeans_plus_plus(x: np.ndarray, ks: np.ndarray, seed: int) -> np.ndarray:
+def _seeding_draws(
+    n: int, ks: np.ndarray, trials: list[int], seed: int, legacy: bool
+) -> tuple[np.ndarray, np.ndarray]:
+    """Every random number the k-means++ seeding of each model uses, drawn up front.
+
+    Returns the index of each model's first centre (M,) and the uniforms of its later
+    steps (M, k_max - 1, max trials). scikit-learn (``_kmeans_plusplus``, called by
+    ``GaussianMixture._initialize_parameters`` through ``KMeans(n_init=1)`` with the
+    mixture's ``RandomState(random_state)``) draws the first centre with
+    ``choice(n, p=weights / weights.sum())`` and then ``uniform(size=trials)`` per step;
+    each model here repeats those calls on a ``RandomState(seed)`` of its own, so its
+    draws are scikit-learn's. (One ``uniform`` call of (k - 1) x trials values yields the
+    same numbers as k - 1 calls of ``trials``.) Models with fewer trials repeat their
+    first one in the padding: a duplicate candidate never wins the argmin.
+    """
+    m_count, k_max = ks.size, int(ks.max())
+    first = np.empty(m_count, dtype=np.int64)
+    uniforms = np.zeros((m_count, max(k_max - 1, 1), max(trials)))
+    uniform_weights = np.ones(n) / n
+    for m, k in enumerate(ks):
+        if legacy:
+            stream = np.random.default_rng([seed, int(k)])
+            first[m] = stream.integers(n)
+            draws = stream.random((int(k) - 1, trials[m]))
+        else:
+            state = np.random.RandomState(seed)
+            first[m] = state.choice(n, p=uniform_weights)
+            draws = state.uniform(size=(int(k) - 1, trials[m]))
+        uniforms[m, : k - 1, : trials[m]] = draws
+        uniforms[m, : k - 1, trials[m] :] = draws[:, :1]
+    return first, uniforms
+
+
+def _kmeans_plus_plus(x: np.ndarray, ks: np.ndarray, seed: int, legacy: bool = False) -> np.ndarray:
     """Greedy k-means++ seeding (Arthur & Vassilvitskii 2007) of every model, (M, k_max, d).
 
     As in scikit-learn: the first centre is a uniformly drawn point; each next one is the
-    best (lowest total squared distance) of ``2 + int(log k)`` candidates drawn with
-    probability proportional to the squared distance to the nearest chosen centre.
+    best (lowest total squared distance to the nearest centre) of ``2 + int(log k)``
+    candidates drawn with probability proportional to the squared distance to the
+    nearest chosen centre. Squared distances are expanded as scikit-learn's
+    ``_euclidean_distances`` does (``|c|^2 - 2 c.x + |x|^2``, clipped at 0).
     """
     n, d = x.shape
     m_count, k_max = ks.size, int(ks.max())
     trials = [2 + int(math.log(k)) for k in ks]
-    # Every random number a model needs, drawn up front from its own stream. Models with
-    # fewer trials repeat their first one: a duplicate candidate never wins argmin.
-    first = np.empty(m_count, dtype=np.int64)
-    uniforms = np.zeros((m_count, max(k_max - 1, 1), max(trials)))
-    for m, k in enumerate(ks):
-        rng = np.random.default_rng([seed, int(k)])
-        first[m] = rng.integers(n)
-        draws = rng.random((int(k) - 1, trials[m]))
-        uniforms[m, : k - 1, : trials[m]] = draws
-        uniforms[m, : k - 1, trials[m] :] = draws[:, :1]
+    first, uniforms = _seeding_draws(n, ks, trials, seed, legacy)
     centres = np.zeros((m_count, k_max, d))
     centres[:, 0] = x[first]
-    closest = _squared_distances(x, centres[:, 0])  # (M, n)
     squared_norms = np.einsum("nd,nd->n", x, x)
+    if legacy:
+        closest = _squared_distances(x, centres[:, 0])  # (M, n)
+    else:
+        closest = _expanded_distances(centres[:, None, 0], x, squared_norms)[:, 0]
     potential = closest.sum(axis=1)
     for j in range(1, k_max):
         part = np.flatnonzero(ks > j)
@@ -327,13 +380,8 @@ def _kmeans_plus_plus(x: np.ndarray, ks: np.ndarray, seed: int) -> np.ndarray:
         # searchsorted(cumulative, target) row by row: how many sums lie below the target.
         picks = np.minimum((cumulative[:, None, :] < targets[:, :, None]).sum(axis=2), n - 1)
         candidates = x[picks]  # (P, T, d)
-        # Expanded |c - x|^2 (one matrix product), clipped: round-off may dip below 0.
-        distances = (
-            np.einsum("ptd,ptd->pt", candidates, candidates)[..., None]
-            - 2.0 * (candidates @ x.T)
-            + squared_norms
-        )
-        reach = np.minimum(closest[part, None, :], np.maximum(distances, 0.0))
+        distances = _expanded_distances(candidates, x, squared_norms)
+        reach = np.minimum(closest[part, None, :], distances)
         potentials = reach.sum(axis=2)
         best = potentials.argmin(axis=1)
         rows = np.arange(part.size)
@@ -343,18 +391,40 @@ def _kmeans_plus_plus(x: np.ndarray, ks: np.ndarray, seed: int) -> np.ndarray:
     return centres
 
 
+def _expanded_distances(
+    candidates: np.ndarray, x: np.ndarray, squared_norms: np.ndarray
+) -> np.ndarray:
+    """|c - x|^2 of candidates (P, T, d) to every point (P, T, n), as one matrix product.
+
+    Clipped at 0: round-off may dip below it.
+    """
+    distances = (
+        np.einsum("ptd,ptd->pt", candidates, candidates)[..., None]
+        - 2.0 * (candidates @ x.T)
+        + squared_norms
+    )
+    return np.maximum(distances, 0.0)
+
+
 def _squared_distances(x: np.ndarray, centres: np.ndarray) -> np.ndarray:
     gap = centres[:, None, :] - x[None, :, :]
     return np.einsum("mnd,mnd->mn", gap, gap)
 
 
-def _lloyd(x: np.ndarray, centres: np.ndarray, ks: np.ndarray) -> np.ndarray:
+def _lloyd(
+    x: np.ndarray,
+    centres: np.ndarray,
+    ks: np.ndarray,
+    legacy: bool = False,
+    max_iter: int = KMEANS_MAX_ITER,
+) -> np.ndarray:
     """Lloyd iterations from ``centres`` (M, k_max, d); the final labels (M, n).
 
     scikit-learn's stopping rule: labels unchanged, or a total squared centre shift of at
     most 1e-4 times the mean per-feature variance, or 300 iterations. A model that stops
-    is frozen. A cluster left empty moves to the point farthest from its centre, as in
-    scikit-learn, so that no component starts EM without points when avoidable.
+    is frozen. A cluster left empty is re-seeded on a point far from its centre, as in
+    scikit-learn (see :func:`_relocate_like_sklearn`), so that no component starts EM
+    without points when avoidable. ``centres`` ends holding the final centres.
     """
     n = x.shape[0]
     k_max = centres.shape[1]
@@ -362,7 +432,7 @@ def _lloyd(x: np.ndarray, centres: np.ndarray, ks: np.ndarray) -> np.ndarray:
     tol = KMEANS_TOL * float(np.mean(np.var(x, axis=0)))
     labels = np.full((ks.size, n), -1, dtype=np.int64)
     done = np.zeros(ks.size, dtype=bool)
-    for _ in range(KMEANS_MAX_ITER):
+    for _ in range(max_iter):
         active = np.flatnonzero(~done)
         if active.size == 0:
             break
@@ -371,10 +441,18 @@ def _lloyd(x: np.ndarray, centres: np.ndarray, ks: np.ndarray) -> np.ndarray:
         one_hot = (new_labels[:, None, :] == np.arange(k_max)[None, :, None]).astype(float)
         counts = one_hot.sum(axis=2)  # (A, k_max)
         sums = one_hot @ x  # (A, k_max, d)
-        new = np.where(counts[..., None] > 0, sums / np.maximum(counts, 1.0)[..., None], old)
         empty = (counts == 0) & ~missing[active]
-        if empty.any():
-            _relocate_empty(x, old, new, new_labels, empty)
+        if legacy:
+            new = np.where(counts[..., None] > 0, sums / np.maximum(counts, 1.0)[..., None], old)
+            if empty.any():
+                _relocate_empty(x, old, new, new_labels, empty)
+        else:
+            if empty.any():
+                _relocate_like_sklearn(x, old, sums, counts, new_labels, empty)
+            # scikit-learn's _average_centers multiplies by the reciprocal.
+            new = sums * (1.0 / np.maximum(counts, 1.0))[..., None]
+            if (empty := (counts == 0) & ~missing[active]).any():
+                _park_empty_like_sklearn(new, sums, counts, empty, missing[active])
         shift = ((new - old) ** 2).sum(axis=(1, 2))
         unchanged = np.all(new_labels == labels[active], axis=1)
         centres[active] = new
@@ -393,13 +471,57 @@ def _nearest(x: np.ndarray, centres: np.ndarray, missing: np.ndarray) -> np.ndar
     return scores.argmin(axis=1)
 
 
+def _relocate_like_sklearn(
+    x: np.ndarray,
+    old: np.ndarray,
+    sums: np.ndarray,
+    counts: np.ndarray,
+    labels: np.ndarray,
+    empty: np.ndarray,
+) -> None:
+    """Re-seed each empty cluster on a far point, in place on ``sums``/``counts``.
+
+    scikit-learn's ``_relocate_empty_clusters_dense``: the points farthest from the
+    centre they were assigned to (``argpartition(distances, -n_empty)``, read from the
+    end) go, one per empty cluster in index order, from their cluster (whose sum and
+    count lose them) to the empty one; nothing moves when every point sits on its centre
+    (more clusters than distinct points). Rare, so a loop.
+    """
+    for a in np.flatnonzero(empty.any(axis=1)):
+        clusters = np.flatnonzero(empty[a])
+        distances = ((x - old[a, labels[a]]) ** 2).sum(axis=1)
+        if distances.max() == 0:
+            continue
+        far = np.argpartition(distances, -clusters.size)[: -clusters.size - 1 : -1]
+        for cluster, point in zip(clusters, far, strict=True):
+            source = labels[a, point]
+            sums[a, source] -= x[point]
+            sums[a, cluster] = x[point]
+            counts[a, cluster] = 1.0
+            counts[a, source] -= 1.0
+
+
+def _park_empty_like_sklearn(
+    new: np.ndarray, sums: np.ndarray, counts: np.ndarray, empty: np.ndarray, missing: np.ndarray
+) -> None:
+    """Clusters still empty after relocation take the largest cluster's centre.
+
+    scikit-learn's ``_average_centers`` walks the clusters in order, dividing each sum by
+    its count in place and copying the largest cluster's row into empty ones, so an empty
+    cluster before the largest copies its raw sum. Reproduced as is (only windows with
+    fewer distinct points than clusters get here).
+    """
+    for a in np.flatnonzero(empty.any(axis=1)):
+        largest = int(np.argmax(np.where(missing[a], -np.inf, counts[a])))
+        for cluster in np.flatnonzero(empty[a]):
+            new[a, cluster] = new[a, largest] if cluster > largest else sums[a, largest]
+
+
 def _relocate_empty(
     x: np.ndarray, old: np.ndarray, new: np.ndarray, labels: np.ndarray, empty: np.ndarray
 ) -> None:
-    """Move each empty cluster (in place, in ``new``) onto a far point (rare: a loop).
-
-    The farthest points from their own centres go first, one per empty cluster.
-    """
+    """The earlier release's relocation (legacy fits only): each empty cluster moves onto
+    a far point (in place, in ``new``), the farthest first; its old cluster keeps it."""
     for a in np.flatnonzero(empty.any(axis=1)):
         far = ((x - old[a, labels[a]]) ** 2).sum(axis=1)
         order = np.argsort(-far, kind="stable")
@@ -449,22 +571,46 @@ def _m_step(
     layout: _Layout,
     origin: np.ndarray,
     reg_covar: float,
+    legacy: bool = False,
+    total: float | None = None,
 ) -> _Params:
     """Weights, means and regularised covariances from responsibilities (C, n).
 
-    ``origin`` is the original coordinates' origin in the centred ones (minus the centre).
+    scikit-learn's ``_estimate_gaussian_parameters``, with the mass ``nk = sum(r) +
+    floor``: ``mean = sum(r x) / nk`` and ``cov = sum(r (x - mean)(x - mean)^T) / nk +
+    reg_covar I``, here from the moments ``S = sum r``, ``Sx``, ``Sxx`` of the centred data
+    as ``(Sxx - mean Sx^T - Sx mean^T + S mean mean^T) / nk``. For an empty component
+    (S = 0) that is scikit-learn's mean at the origin of the original coordinates (ALP 0:
+    never picked for sampling) and covariance reg_covar I. Weights are the masses over
+    their sum, or over ``total`` (scikit-learn's initialisation divides by n).
+    ``origin`` is the original coordinates' origin in the centred ones (minus the
+    centre). ``legacy``: the earlier release's arithmetic, ``(Sx - floor origin) / nk``
+    and ``Sxx / nk - mean mean^T``, which put an empty component at twice the window's
+    mean with a covariance that needed extra ridge.
     """
     d = origin.size
     moments = resp @ features  # (C, d^2 + d + 1): sum r x x^T, sum r x, sum r
-    mass = moments[:, -1] + _MASS_FLOOR
-    # scikit-learn's mean, sum(r x) / (sum(r) + floor), in the original coordinates:
-    # the floor pulls an empty component to the origin, whose ALP of 0 keeps it from
-    # ever being picked for sampling (see _MASS_FLOOR).
-    means = (moments[:, d * d : d * d + d] - _MASS_FLOOR * origin) / mass[:, None]
-    second = moments[:, : d * d].reshape(-1, d, d) / mass[:, None, None]
-    covariances = second - means[:, :, None] * means[:, None, :]
+    raw_mass = moments[:, -1]
+    mass = raw_mass + _MASS_FLOOR
+    first = moments[:, d * d : d * d + d]
+    second = moments[:, : d * d].reshape(-1, d, d)
+    if legacy:
+        means = (first - _MASS_FLOOR * origin) / mass[:, None]
+        covariances = second / mass[:, None, None] - means[:, :, None] * means[:, None, :]
+    else:
+        means = (first + _MASS_FLOOR * origin) / mass[:, None]
+        cross = means[:, :, None] * first[:, None, :]
+        covariances = (
+            second
+            - cross
+            - np.swapaxes(cross, 1, 2)
+            + raw_mass[:, None, None] * (means[:, :, None] * means[:, None, :])
+        ) / mass[:, None, None]
     covariances[:, np.arange(d), np.arange(d)] += reg_covar
-    log_weights = np.log(mass) - np.log(np.add.reduceat(mass, layout.starts))[layout.model_of]
+    if total is None:
+        log_weights = np.log(mass) - np.log(np.add.reduceat(mass, layout.starts))[layout.model_of]
+    else:
+        log_weights = np.log(mass) - math.log(total)
     covariances, cholesky, jittered = _factorise(covariances, reg_covar)
     terms = _log_density_terms(log_weights, means, cholesky)
     return _Params(log_weights, means, covariances, terms, jittered)

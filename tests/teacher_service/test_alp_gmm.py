@@ -1,12 +1,13 @@
 """ALP-GMM (AGAIN appendix A, Alg. 1) on the toy student."""
 
 import json
+from pathlib import Path
 
 import numpy as np
 import pytest
 
 from student_worker.toy import ToyStudent
-from teacher_service.teachers import ALPGMMTeacher, make_teacher
+from teacher_service.teachers import ALPGMMTeacher, decode_state, encode_state, make_teacher
 from teacher_service.teachers.gaussians import ALPMixture
 from tests.teacher_service.conftest import HIGH, LOW, TOY_REWARDS, drive
 
@@ -35,29 +36,103 @@ def test_bootstrap_is_uniform_then_fits_every_fit_rate():
     assert all(len(g.mean) == 2 and len(g.covariance) == 2 for g in state.gaussians)
 
 
-def test_fit_keeps_the_lowest_aic_mixture():
-    import copy
-
+@pytest.mark.parametrize("backend", ["numpy", "sklearn"])
+def test_fit_keeps_the_lowest_aic_mixture_of_the_reference(backend):
+    """The reference's refit: GaussianMixture(k, random_state=<the teacher's seed>) for
+    k = 2..10, lowest AIC kept; both backends give that mixture."""
     from sklearn.mixture import GaussianMixture
 
-    teacher = new_teacher(fit_rate=200)
+    teacher = new_teacher(seed=42, fit_rate=200, gmm_backend=backend)
     rng = np.random.default_rng(5)
     # Three separated clusters with distinct progress: AIC should not pick one blob.
     centres = [(0.5, 1.0), (2.5, 5.0), (1.5, 3.0)]
     for i in range(200):
-        if i == 199:
-            fit_seed = int(copy.deepcopy(teacher._rng).integers(2**31 - 1))
         task = np.clip(rng.normal(centres[i % 3], 0.05), LOW, HIGH)
         teacher.update(task, float(i % 3) / 2)
     window = np.column_stack([teacher.history.tasks, teacher.history.alps])
-    aics = {
-        k: GaussianMixture(k, covariance_type="full", random_state=fit_seed).fit(window).aic(window)
+    gmms = [
+        GaussianMixture(k, covariance_type="full", random_state=42).fit(window)
         for k in range(2, 11)
-    }
+    ]
+    best = min(gmms, key=lambda g: g.aic(window))
     kept = teacher.mixture
     assert kept is not None
-    assert kept.size == min(aics, key=aics.__getitem__)
-    assert kept.size >= 3
+    assert kept.size == best.n_components >= 3
+    np.testing.assert_allclose(kept.means, best.means_, rtol=1e-6, atol=1e-8)
+
+
+class _Recorder:
+    """A fitter that runs each job here and keeps it."""
+
+    def __init__(self) -> None:
+        self.jobs: list = []
+
+    def __call__(self, job):
+        self.jobs.append(job)
+        return job.run()
+
+
+@pytest.mark.parametrize("seed", [7, 2**40 + 7])
+def test_every_refit_is_seeded_with_the_teachers_seed(seed):
+    """As in the reference, whose mixtures are built once with random_state = the seed:
+    every refit starts from the same stream, and fitting draws nothing from the stream
+    that samples tasks. (The earlier release drew a fresh seed per refit from it.)"""
+    teacher = new_teacher(seed=seed)
+    recorder = _Recorder()
+    teacher.use_fitter(recorder)
+    student = ToyStudent(LOW, HIGH, seed=0)
+    drive(teacher, student, 749)
+    task = teacher.sample_task()
+    rng_before = teacher._rng.bit_generator.state
+    teacher.update(task, student.episode(task))  # the third refit
+    assert teacher._rng.bit_generator.state == rng_before  # it drew nothing
+    assert len(recorder.jobs) == 3
+    assert {job.seed for job in recorder.jobs} == {seed % 2**32} == {teacher.fit_seed}
+    assert not any(job.legacy for job in recorder.jobs)
+
+
+def test_fit_seed_is_part_of_the_state_and_checked():
+    teacher = new_teacher(seed=3)
+    drive(teacher, ToyStudent(LOW, HIGH, seed=0), 260)
+    state = teacher.state_dict()
+    assert state["teacher"]["fit_seed"] == 3
+    other = new_teacher(seed=3)
+    state["teacher"]["fit_seed"] = 99
+    other.load_state_dict(state)
+    assert other.fit_seed == 99
+    before = encode_state(other.state_dict())
+    for bad in (-1, 2**32, 1.5, True, "3"):
+        state["teacher"]["fit_seed"] = bad
+        with pytest.raises(ValueError, match="fit_seed"):
+            other.load_state_dict(state)
+        assert other.fit_seed == 99 and encode_state(other.state_dict()) == before
+
+
+@pytest.mark.parametrize("backend", ["numpy", "sklearn"])
+def test_a_state_from_the_earlier_release_continues_exactly(backend):
+    """tests/teacher_service/data/legacy_alp_gmm_<backend>.npz was written by the release
+    before per-teacher fit seeds (commit cf7e069): an ALP-GMM (seed 5, toy student seed 2)
+    saved after 510 episodes, and the 520 tasks it proposed next (two refits) with their
+    returns. Its state has no fit_seed: restored today, the teacher draws a seed per
+    refit from its RNG and runs the numpy backend's earlier arithmetic, so it proposes
+    the very same tasks and ends on the very same mixture."""
+    data = np.load(Path(__file__).parent / "data" / f"legacy_alp_gmm_{backend}.npz")
+    state = decode_state(data["state"].tobytes())
+    assert "fit_seed" not in state["teacher"]
+    teacher = new_teacher(seed=5, gmm_backend=backend)
+    recorder = _Recorder()
+    teacher.use_fitter(recorder)
+    teacher.load_state_dict(state)
+    assert teacher.fit_seed is None
+    for task, reward in zip(data["tasks"], data["rewards"], strict=True):
+        proposed = teacher.sample_task()
+        assert np.array_equal(proposed, task)
+        teacher.update(proposed, float(reward))
+    assert teacher.fit_count == 4 and len(recorder.jobs) == 2
+    assert all(job.legacy for job in recorder.jobs)
+    assert np.array_equal(teacher.mixture.means, data["final_means"])
+    # It stays a legacy teacher across its own state round-trips.
+    assert "fit_seed" not in teacher.state_dict()["teacher"]
 
 
 def test_samples_follow_alp_and_stay_in_box():

@@ -1,19 +1,20 @@
 """The ALP-GMM refit's two backends (AGAIN appendix A, Alg. 1; ALP-GMM 2019).
 
-The numpy backend (:func:`fit_mixtures`) must run scikit-learn's algorithm: these tests
-compare it with scikit-learn on real computations, step by step where the random
-streams can be shared (Lloyd from the same centres, EM from the same initial
-parameters) and statistically over seeds where they cannot (the whole refit).
+The numpy backend (:func:`fit_mixtures`) must run scikit-learn's algorithm with
+scikit-learn's random stream: these tests compare it with scikit-learn on real
+computations, step by step (k-means++ from the same seed, Lloyd from the same centres,
+EM from the same initial parameters) and whole refits from the same seed.
 """
 
 from __future__ import annotations
 
+import copy
 import pickle
 import warnings
 
 import numpy as np
 import pytest
-from sklearn.cluster import KMeans
+from sklearn.cluster import KMeans, kmeans_plusplus
 from sklearn.exceptions import ConvergenceWarning
 from sklearn.mixture import GaussianMixture
 
@@ -159,19 +160,40 @@ def test_score_and_aic_match_sklearn_on_the_same_parameters(alp_gmm_window):
         assert n_parameters(k, window.shape[1]) == gmm._n_parameters()
 
 
-@pytest.mark.parametrize("name", ["alp-gmm", "5-d-tasks", "constant-alp"])
+@pytest.mark.parametrize("name", ["alp-gmm", "5-d-tasks", "constant-alp", "one-point"])
 def test_lloyd_from_the_same_centres_gives_sklearns_labels(name, alp_gmm_window):
     window = _windows(alp_gmm_window)[name]
     x = window - window.mean(axis=0)
     for k in (2, 5, 10):
         ks = np.array([k])
         centres = gmm_fit._kmeans_plus_plus(x, ks, seed=3)
-        # k-means++ picks k distinct data points.
-        assert len({tuple(c) for c in centres[0]}) == k
+        # k-means++ picks k data points (distinct ones where the window has them).
+        assert len({tuple(c) for c in centres[0]}) == min(k, len({tuple(p) for p in x}))
         assert all(np.any(np.all(x == c, axis=1)) for c in centres[0])
         ours = gmm_fit._lloyd(x, centres.copy(), ks)[0]
-        theirs = KMeans(k, init=centres[0], n_init=1).fit(x).labels_
+        with warnings.catch_warnings():
+            warnings.simplefilter("ignore", ConvergenceWarning)  # one-point: 1 cluster
+            theirs = KMeans(k, init=centres[0], n_init=1).fit(x).labels_
         assert np.array_equal(ours, theirs)
+
+
+@pytest.mark.parametrize("far", [1, 2])
+def test_lloyd_reseeds_empty_clusters_like_sklearn(far, alp_gmm_window):
+    """Centres far from every point are empty after the first assignment. scikit-learn
+    moves each onto one of the points farthest from their centres *and takes that point
+    out of its old cluster*; the earlier release left it in both, so the first step's
+    centres differed."""
+    x = alp_gmm_window - alp_gmm_window.mean(axis=0)
+    rng = np.random.default_rng(0)
+    init = np.concatenate([x[rng.choice(len(x), 5, replace=False)], np.full((far, 3), 50.0)])
+    init[-1] *= -1
+    ks = np.array([len(init)])
+    for max_iter in (1, 2, 300):
+        ours = init[None].copy()
+        labels = gmm_fit._lloyd(x, ours, ks, max_iter=max_iter)[0]
+        theirs = KMeans(len(init), init=init, n_init=1, max_iter=max_iter).fit(x)
+        np.testing.assert_allclose(ours[0], theirs.cluster_centers_, rtol=1e-9, atol=1e-12)
+        assert np.array_equal(labels, theirs.labels_)
 
 
 @pytest.mark.parametrize("name", ["alp-gmm", "separated", "5-d-tasks", "constant-alp"])
@@ -196,25 +218,52 @@ def test_em_from_the_same_start_follows_sklearn(name, alp_gmm_window):
         np.testing.assert_allclose(ours.covariances[0], theirs.covariances_, rtol=1e-5, atol=1e-9)
 
 
-@pytest.mark.parametrize("name", ["alp-gmm", "5-d-tasks"])
-def test_selected_fit_is_as_likely_as_sklearns_over_seeds(name, alp_gmm_window):
-    """Over 20 seeds, the kept model's mean log-likelihood per sample matches sklearn's.
+@pytest.mark.parametrize("name", ["alp-gmm", "5-d-tasks", "constant-alp", "duplicated"])
+def test_kmeans_plus_plus_draws_sklearns_centres_from_the_same_seed(name, alp_gmm_window):
+    """Every k seeds from its own RandomState(seed), in scikit-learn's order of draws.
 
-    Random streams differ, so single seeds land in different local optima. The paired
-    gaps (sklearn minus numpy) must have a median no more than two standard errors above
-    zero (SE of a median ~ 1.25 std / sqrt(n)) and under 0.1 nats per sample; numpy
-    doing better is fine.
+    The earlier release drew from an independent stream per k, so from one seed the two
+    backends started from different centres (and the nine k of a refit shared nothing).
     """
     window = _windows(alp_gmm_window)[name]
-    gaps = []
-    for seed in range(20):
+    x = window - window.mean(axis=0)  # KMeans.fit seeds on the centred data
+    ks = np.array(list(KS))
+    for seed in (0, 7, 2**32 - 1):
+        ours = gmm_fit._kmeans_plus_plus(x, ks, seed)
+        for m, k in enumerate(ks):
+            theirs, _ = kmeans_plusplus(x, int(k), random_state=np.random.RandomState(seed))
+            np.testing.assert_array_equal(ours[m, :k], theirs)
+        # One stream per k from the same seed: every k starts from the same point.
+        assert all(np.array_equal(ours[m, 0], ours[0, 0]) for m in range(ks.size))
+
+
+@pytest.mark.parametrize("name", ["alp-gmm", "separated", "5-d-tasks", "constant-alp"])
+def test_whole_refit_equals_sklearns_from_the_same_seed(name, alp_gmm_window):
+    """GaussianMixture(k, random_state=seed).fit for every k: same parameters (round-off
+    aside), same EM iterations, same AIC, so the same kept k."""
+    window = _windows(alp_gmm_window)[name]
+    for seed in (0, 3):
         fit = fit_mixtures(window, KS, seed)
-        fits = _sklearn_fits(window, seed)
-        best = min(fits, key=lambda g: g.aic(window))
-        gaps.append(best.score(window) - fit.mean_log_likelihood[fit.best])
-    median = float(np.median(gaps))
-    standard_error = 1.2533 * float(np.std(gaps)) / np.sqrt(len(gaps))
-    assert median <= 2 * standard_error and median <= 0.1, (median, standard_error)
+        gmms = _sklearn_fits(window, seed)
+        for i, gmm in enumerate(gmms):
+            assert fit.n_iter[i] == gmm.n_iter_
+            np.testing.assert_allclose(fit.weights[i], gmm.weights_, rtol=1e-6, atol=1e-9)
+            np.testing.assert_allclose(fit.means[i], gmm.means_, rtol=1e-6, atol=1e-8)
+            np.testing.assert_allclose(fit.covariances[i], gmm.covariances_, rtol=1e-5, atol=1e-9)
+            assert fit.aic[i] == pytest.approx(gmm.aic(window), rel=1e-7, abs=1e-6)
+        assert fit.ks[fit.best] == min(gmms, key=lambda g: g.aic(window)).n_components
+
+
+def test_refits_keep_sklearns_k_on_real_windows_over_seeds(alp_gmm_window):
+    """The kept mixture is scikit-learn's on every one of 20 seeds of a real window
+    (with independent streams per k the two agreed on about a third of the windows of
+    a toy run, and the numpy fits had systematically lower AICs: docs/gmm-backends.md)."""
+    window = alp_gmm_window
+    for seed in range(20):
+        ours = GMMFitJob(window, seed, 2, 10, 100).run()
+        theirs = GMMFitJob(window, seed, 2, 10, 100, backend="sklearn").run()
+        assert ours.size == theirs.size
+        np.testing.assert_allclose(ours.means, theirs.means, rtol=1e-6, atol=1e-8)
 
 
 def test_both_backends_mostly_select_the_true_k_on_separated_clusters():
@@ -243,6 +292,36 @@ def test_constant_alp_column_gets_reg_covar_variance():
         np.testing.assert_allclose(means[:, -1], 0.0, atol=1e-12)
         np.testing.assert_allclose(covariances[:, -1, -1], gmm_fit.REG_COVAR, rtol=1e-6)
     assert not fit.extra_regularisation.any()
+
+
+def test_empty_and_nearly_empty_components_get_sklearns_parameters():
+    """With no (or next to no) responsibility, scikit-learn's M-step puts a component's
+    mean at the origin of the data's coordinates (its ALP, 0, keeps it from being
+    sampled) and its covariance at reg_covar I. The earlier release put an empty
+    component at twice the window's mean (a positive ALP: sampled, and a niche of the
+    prior when above delta_LP) with a covariance that needed extra ridge."""
+    from sklearn.mixture._gaussian_mixture import _estimate_gaussian_parameters
+
+    rng = np.random.default_rng(2)
+    window = rng.uniform(0.0, 1.0, (40, 3)) + np.array([1.0, 4.0, 0.3])
+    resp = np.zeros((40, 4))
+    resp[:20, 0] = 1.0
+    resp[20:, 1] = 1.0
+    resp[:, 2] = 0.0  # empty
+    resp[:, 3] = 1e-17  # nearly empty: its mass is below scikit-learn's floor
+    resp /= resp.sum(axis=1, keepdims=True)
+    centre = window.mean(axis=0)
+    x = window - centre
+    params = gmm_fit._m_step(
+        gmm_fit._features(x), resp.T, gmm_fit._Layout.of([4]), -centre, gmm_fit.REG_COVAR
+    )
+    nk, means, covariances = _estimate_gaussian_parameters(window, resp, gmm_fit.REG_COVAR, "full")
+    np.testing.assert_allclose(params.means + centre, means, rtol=1e-9, atol=1e-12)
+    np.testing.assert_allclose(params.covariances, covariances, rtol=1e-7, atol=1e-12)
+    np.testing.assert_allclose(np.exp(params.log_weights), nk / nk.sum(), rtol=1e-9)
+    np.testing.assert_allclose(params.means[2] + centre, 0.0, atol=1e-12)
+    np.testing.assert_allclose(params.covariances[2], gmm_fit.REG_COVAR * np.eye(3))
+    assert not params.jittered.any()
 
 
 def test_ill_conditioned_window_is_regularised_where_sklearn_raises():
@@ -298,3 +377,25 @@ def test_again_passes_the_backend_to_its_live_alp_gmm(prior):
     assert teacher.hyperparameters()["alp_gmm"]["gmm_backend"] == "sklearn"
     drive(teacher, ToyStudent(LOW, HIGH, seed=0), 250)
     assert teacher.alp_gmm.fit_count == 1  # type: ignore[attr-defined]
+
+
+def test_again_seeds_its_live_refits_and_restores_older_states_as_they_were(prior):
+    """AGAIN's live ALP-GMM seeds every refit with its own seed; an AGAIN state of the
+    earlier release (no fit_seed in its live teacher) restores to per-refit seeds drawn
+    from the live teacher's RNG, so it goes on as it was created."""
+    teacher = make_teacher("again-r", LOW, HIGH, 5, TOY_REWARDS, prior=prior)
+    live = teacher.alp_gmm  # type: ignore[attr-defined]
+    drive(teacher, ToyStudent(LOW, HIGH, seed=0), 250)
+    assert live.fit_count == 1 and live.fit_seed == live.seed % 2**32
+    state = teacher.state_dict()
+    assert state["teacher"]["alp_gmm"]["teacher"]["fit_seed"] == live.fit_seed
+    del state["teacher"]["alp_gmm"]["teacher"]["fit_seed"]
+    restored = make_teacher("again-r", LOW, HIGH, 5, TOY_REWARDS, prior=prior)
+    restored.load_state_dict(state)
+    restored_live = restored.alp_gmm  # type: ignore[attr-defined]
+    assert restored_live.fit_seed is None
+    jobs: list[GMMFitJob] = []
+    restored.use_fitter(lambda job: jobs.append(job) or job.run())
+    expected_seed = int(copy.deepcopy(restored_live._rng).integers(2**31 - 1))
+    drive(restored, ToyStudent(LOW, HIGH, seed=0), 250)
+    assert [(job.seed, job.legacy) for job in jobs] == [(expected_seed, True)]
