@@ -14,13 +14,23 @@ ALP-GMM at E (``*`` better, ``-`` worse, p < 0.05), then the per-call costs of t
 teachers (``update`` at 1k and 100k episodes of history, ``sample_task``, one refit).
 
     python benchmarks/toy_teachers.py [--seeds 30] [--episodes 20000] [--workers 2]
+
+``--compare-backends`` runs the protocol twice on the same seeds, once per GMM refit
+backend (numpy, sklearn), and prints both tables and, per condition, the paired
+difference numpy - sklearn (mean ± standard error over seeds), the paired t-test and
+Welch's t-test between the backends, then a sign test over the conditions' mean
+differences and over every non-zero per-seed difference (two-sided binomial tests;
+ties are left out). The same algorithm must give the same distribution of results
+whichever backend fits the GMMs (docs/gmm-backends.md).
 """
 
 from __future__ import annotations
 
 import argparse
 import json
+import math
 import multiprocessing
+import subprocess
 import sys
 import time
 from dataclasses import dataclass
@@ -29,7 +39,7 @@ from typing import Any
 
 import numpy as np
 
-from orchestration.statistics import welch_mark
+from orchestration.statistics import sem, welch_mark, welch_p
 from student_worker.toy import ToyStudent, ToyStudentConfig
 from teacher_service.teachers import ALPGMMTeacher, make_teacher
 from teacher_service.threads import limit_threads
@@ -136,6 +146,105 @@ def format_table(results: list[dict[str, tuple[float, float]]], episodes: int) -
     return "\n".join(lines)
 
 
+Scores = list[dict[str, tuple[float, float]]]
+
+
+def _sign_test(differences: np.ndarray) -> tuple[int, int, float]:
+    """Positive and negative counts of ``differences`` (zeros left out) and the two-sided
+    binomial p-value of that split under p = 1/2 (1.0 when there is no non-zero one)."""
+    from scipy import stats
+
+    positive, negative = int(np.sum(differences > 0)), int(np.sum(differences < 0))
+    if positive + negative == 0:
+        return 0, 0, 1.0
+    return positive, negative, float(stats.binomtest(positive, positive + negative).pvalue)
+
+
+def _paired_p(a: np.ndarray, b: np.ndarray) -> float:
+    """Two-sided paired t-test p-value; NaN when every difference is the same."""
+    from scipy import stats
+
+    differences = a - b
+    if differences.size < 2 or np.all(differences == differences[0]):
+        return math.nan
+    return float(stats.ttest_rel(a, b).pvalue)
+
+
+def format_backend_comparison(numpy_results: Scores, sklearn_results: Scores) -> str:
+    """Per condition at E: both backends, the paired difference and its tests; the sign
+    tests and the mean absolute difference below."""
+
+    def cell(values: np.ndarray) -> str:
+        return f"{np.mean(values):.1f} ± {np.std(values):.1f}"
+
+    def p_text(p: float) -> str:
+        return "—" if math.isnan(p) else f"{p:.2f}"
+
+    lines = [
+        "| condition | numpy at E | sklearn at E | numpy − sklearn (mean ± SE) "
+        "| seeds +/−/0 | paired t p | Welch p |",
+        "|---|---|---|---|---|---|---|",
+    ]
+    mean_differences, all_differences, two_stage = [], [], []
+    for condition in CONDITIONS:
+        a = np.array([r[condition][1] for r in numpy_results])
+        b = np.array([r[condition][1] for r in sklearn_results])
+        differences = a - b
+        positive, negative, _ = _sign_test(differences)
+        ties = differences.size - positive - negative
+        mean_differences.append(float(differences.mean()))
+        all_differences.extend(differences.tolist())
+        if condition.split(" ")[0] in SECOND_RUNS:
+            two_stage.append(float(differences.mean()))
+        lines.append(
+            f"| {condition} | {cell(a)} | {cell(b)} | {differences.mean():+.2f} ± "
+            f"{sem(differences):.2f} | {positive}/{negative}/{ties} "
+            f"| {p_text(_paired_p(a, b))} | {p_text(welch_p(a, b))} |"
+        )
+    n_plus, n_minus, p_conditions = _sign_test(np.array(mean_differences))
+    s_plus, s_minus, p_seeds = _sign_test(np.array(all_differences))
+    t_plus, t_minus, p_two_stage = _sign_test(np.array(two_stage))
+    lines += [
+        "",
+        f"sign test over the {len(CONDITIONS)} conditions' mean differences: "
+        f"{n_plus} +, {n_minus} −, p = {p_conditions:.2f}; over the twelve two-stage "
+        f"conditions: {t_plus} +, {t_minus} −, p = {p_two_stage:.2f}",
+        f"sign test over every non-zero per-seed difference: {s_plus} +, {s_minus} −, "
+        f"p = {p_seeds:.2f}",
+        f"mean absolute difference of the condition means: "
+        f"{np.mean(np.abs(mean_differences)):.2f} points (largest "
+        f"{np.max(np.abs(mean_differences)):.2f}); mean absolute per-seed difference: "
+        f"{np.mean(np.abs(all_differences)):.2f} points",
+    ]
+    return "\n".join(lines)
+
+
+def _commit() -> str:
+    """The checked-out commit (and whether the tree differs from it), for the record."""
+    try:
+        root = Path(__file__).resolve().parent.parent
+        head = subprocess.run(
+            ["git", "rev-parse", "--short", "HEAD"], cwd=root, capture_output=True, text=True
+        ).stdout.strip()
+        dirty = subprocess.run(
+            ["git", "status", "--porcelain", "--untracked-files=no"],
+            cwd=root,
+            capture_output=True,
+            text=True,
+        ).stdout.strip()
+    except OSError:
+        return "unknown"
+    return f"{head or 'unknown'}{' (with uncommitted changes)' if dirty else ''}"
+
+
+def run_protocol(protocol: Protocol, seeds: int, root_seed: int, workers: int) -> Scores:
+    jobs = [(i, s, protocol) for i, s in enumerate(np.random.SeedSequence(root_seed).spawn(seeds))]
+    if workers > 1:
+        with multiprocessing.get_context("spawn").Pool(workers) as pool:
+            return pool.map(run_seed, jobs, chunksize=1)
+    return [run_seed(job) for job in jobs]
+
+
 def timed_calls(call: Any, count: int) -> np.ndarray:
     durations = np.empty(count)
     for i in range(count):
@@ -200,31 +309,39 @@ def main(argv: list[str] | None = None) -> int:
         choices=("numpy", "sklearn"),
         help="ALP-GMM refit backend (numpy: the default batched EM; sklearn: the reference's)",
     )
+    parser.add_argument(
+        "--compare-backends",
+        action="store_true",
+        help="run the protocol with both GMM backends on the same seeds and compare them",
+    )
     parser.add_argument("--skip-costs", action="store_true", help="only the protocol table")
     parser.add_argument("--json", type=Path, help="also write the raw scores here")
     args = parser.parse_args(argv)
     limit_threads(1)
 
-    protocol = Protocol(args.episodes, args.grid_transform, args.reward_noise, args.gmm_backend)
-    seeds = np.random.SeedSequence(args.seed).spawn(args.seeds)
-    jobs = [(i, s, protocol) for i, s in enumerate(seeds)]
+    backends = ("numpy", "sklearn") if args.compare_backends else (args.gmm_backend,)
     print(
         f"toy protocol: {args.seeds} seeds x {len(CONDITIONS)} conditions, E = {args.episodes} "
-        f"episodes, grid transform {args.grid_transform!r}, GMM backend {args.gmm_backend}, "
-        f"{args.workers} workers",
+        f"episodes, grid transform {args.grid_transform!r}, root seed {args.seed}, "
+        f"GMM backend {' and '.join(backends)}, {args.workers} workers, commit {_commit()}",
         file=sys.stderr,
     )
-    start = time.perf_counter()
-    if args.workers > 1:
-        with multiprocessing.get_context("spawn").Pool(args.workers) as pool:
-            results = pool.map(run_seed, jobs, chunksize=1)
-    else:
-        results = [run_seed(job) for job in jobs]
-    elapsed = time.perf_counter() - start
-    print(format_table(results, args.episodes))
-    print(f"\n({elapsed:.0f} s wall clock)")
+    runs: dict[str, Scores] = {}
+    for backend in backends:
+        protocol = Protocol(args.episodes, args.grid_transform, args.reward_noise, backend)
+        start = time.perf_counter()
+        runs[backend] = run_protocol(protocol, args.seeds, args.seed, args.workers)
+        elapsed = time.perf_counter() - start
+        if args.compare_backends:
+            print(f"\nGMM backend {backend}:\n")
+        print(format_table(runs[backend], args.episodes))
+        print(f"\n({elapsed:.0f} s wall clock)")
+    if args.compare_backends:
+        print("\nBackends compared on the same seeds, % mastered at E:\n")
+        print(format_backend_comparison(runs["numpy"], runs["sklearn"]))
     if args.json:
-        args.json.write_text(json.dumps(results, indent=1))
+        raw: Any = runs if args.compare_backends else runs[backends[0]]
+        args.json.write_text(json.dumps(raw, indent=1))
 
     if not args.skip_costs:
         costs = measure_costs(args.seed)
