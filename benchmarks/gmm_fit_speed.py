@@ -11,8 +11,9 @@ Windows: the refit windows of a real ALP-GMM run on the toy student (2-D tasks, 
 250 x 3), and synthetic 250 x 6 windows (5-D tasks, exponential ALPs). Quality, per
 window and seed: the kept model's mean log-likelihood per sample under each backend
 (the gap is sklearn minus numpy: positive when sklearn's fit is more likely) and
-whether both keep the same k. Random streams differ, so single windows disagree; the
-medians should sit near zero.
+whether both keep the same k. The numpy backend draws scikit-learn's random stream, so
+from the same seed both should keep the same k with the same likelihood (round-off aside)
+on nearly every window (docs/gmm-backends.md).
 
     python benchmarks/gmm_fit_speed.py [--windows 20] [--repeats 5]
 """
