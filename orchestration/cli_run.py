@@ -47,6 +47,14 @@ def load_preset(name: str) -> Any:
     return load_experiment(preset_path(name))
 
 
+def pretrained_notice(source: str) -> str:
+    """One line that says plainly where the walkers start from (and how it was made)."""
+    from student_worker.pretrain import describe_pretrained
+
+    described = describe_pretrained(source)
+    return f"every walker starts from a pretrained walker, not from scratch: {described}"
+
+
 def register(subparsers: Any) -> None:
     parser = subparsers.add_parser(
         "run",
@@ -108,6 +116,8 @@ def run(args: argparse.Namespace) -> int:
         f"{units:,} {spec.unit} in all",
         file=sys.stderr,
     )
+    if spec.pretrained:
+        print(pretrained_notice(spec.pretrained), file=sys.stderr)
     if spec.student != "toy":
         cpu_hours = units / PAPER_STEPS_PER_CPU_S / 3600 * spec.resources.num_cpus
         print(

@@ -206,7 +206,7 @@ class WalkerLearner:
 
     def _from_pretrained(self, source: str, walker: str) -> Any:
         from student_worker.pretrain import resolve_pretrained
-        from student_worker.sac_checkpoint import load_pretrained
+        from student_worker.sac_checkpoint import load_continued
 
         path, trained_on = resolve_pretrained(source)
         if trained_on is not None and trained_on != walker:
@@ -215,7 +215,7 @@ class WalkerLearner:
                 f"this student is walker-{walker}"
             )
         # Already a walker: no uniform-random warm-up, as for a fine-tuned second run.
-        return load_pretrained(path, replace(self.config, random_steps=0), seed=self.spec.seed)
+        return load_continued(path, replace(self.config, random_steps=0), seed=self.spec.seed)
 
     def _episode_seed(self) -> int:
         seq = np.random.SeedSequence(self.spec.seed, spawn_key=(1, self.episodes))

@@ -6,9 +6,10 @@ every one of its walkers from a walker that this module trained on the flat trac
 height 0, spacing 6), with RL Zoo's BipedalWalker-v3 settings for SAC scaled to a small
 network (:data:`PRETRAIN_SAC`). The curriculum then has to teach it stumps.
 
-The result ships as package data (``student_worker/data/pretrained/<name>/``: the
-networks without the replay buffer, plus ``pretrain.json`` with the settings, the seed,
-the command and the learning curve), so ``make demo`` needs no training beforehand.
+The result ships as package data (``student_worker/data/pretrained/<name>/``: a SAC
+checkpoint with its replay buffer, see :func:`student_worker.sac_checkpoint.load_continued`
+for why the buffer, plus ``pretrain.json`` with the settings, the seed, the command and the
+learning curve), so ``make demo`` needs no training beforehand.
 Remake it with::
 
     python -m student_worker.pretrain --walker default --steps 200000 --seed 0
@@ -32,7 +33,7 @@ import numpy as np
 
 from student_worker.sac_config import SACConfig
 
-__all__ = ["FLAT_TASK", "PRETRAIN_SAC", "pretrain", "resolve_pretrained"]
+__all__ = ["FLAT_TASK", "PRETRAIN_SAC", "describe_pretrained", "pretrain", "resolve_pretrained"]
 
 FLAT_TASK = {"stump_height": 0.0, "stump_spacing": 6.0}
 """The flat track: the lowest stumps (max(0.05, N(0, 0.1)) terrain steps), spaced widest."""
@@ -41,7 +42,7 @@ PRETRAIN_SAC = SACConfig(
     hidden_sizes=(64, 64),
     lr=7.3e-4,
     batch_size=256,
-    buffer_size=300_000,
+    buffer_size=100_000,
     gamma=0.98,
     polyak=0.98,
     auto_entropy=True,
@@ -52,9 +53,10 @@ PRETRAIN_SAC = SACConfig(
     train_freq=64,
     gradient_steps=64,
 )
-"""RL Zoo's SAC settings for BipedalWalker-v3 (lr 7.3e-4, batch 256, buffer 300k, gamma
-0.98, tau 0.02, 64 gradient steps every 64 env steps, 10k learning starts, automatic
-entropy from alpha = 1) with (64, 64) networks instead of (400, 300): 7x cheaper steps."""
+"""RL Zoo's SAC settings for BipedalWalker-v3 (lr 7.3e-4, batch 256, gamma 0.98, tau
+0.02, 64 gradient steps every 64 env steps, 10k learning starts, automatic entropy from
+alpha = 1) with (64, 64) networks instead of (400, 300) (7x cheaper steps) and a buffer of
+100k transitions instead of 300k (the shipped buffer stays small)."""
 
 
 def resolve_pretrained(source: str) -> tuple[Path, str | None]:
@@ -77,6 +79,20 @@ def resolve_pretrained(source: str) -> tuple[Path, str | None]:
     record = path / "pretrain.json"
     walker = json.loads(record.read_text()).get("walker") if record.is_file() else None
     return path, walker
+
+
+def describe_pretrained(source: str) -> str:
+    """``source``, what it was trained on, its final flat return and the command."""
+    path, _ = resolve_pretrained(source)
+    record_file = path / "pretrain.json"
+    if not record_file.is_file():
+        return f"{source} ({path}; no pretrain.json)"
+    record = json.loads(record_file.read_text())
+    at, flat_return = record["evals"][-1]
+    return (
+        f"{source} (SAC, {record['walker']} walker, {record['steps']:,} steps on the flat "
+        f"track, flat test return {flat_return:.0f} at {at:,}; made by `{record['command']}`)"
+    )
 
 
 def _episode_seed(seed: int, episode: int) -> int:
@@ -130,8 +146,10 @@ def pretrain(
             if agent.env_steps % eval_every == 0:
                 test()
         episode += 1
+    if evals[-1][0] != agent.env_steps:
+        test()
     out.mkdir(parents=True, exist_ok=True)
-    agent.save(out, include_buffer=False)
+    agent.save(out, include_buffer=True)
     record = {
         "walker": walker,
         "task": FLAT_TASK,

@@ -146,3 +146,39 @@ def load_pretrained(
         with torch.no_grad():
             agent.log_alpha.copy_(state["log_alpha"])
     return agent
+
+
+def load_continued(path: str | os.PathLike[str], config: SACConfig, seed: int = 0) -> SACAgent:
+    """A new run that *continues* a pretrained agent on new tasks.
+
+    On top of :func:`load_pretrained` (networks, tuned alpha), the Adam moments and, when
+    the checkpoint has one, the replay buffer carry over; the counters and random streams
+    start fresh from ``seed``, and ``config`` (its learning rate included) rules from now
+    on. Why the buffer: a trained SAC agent restarted on a small fresh buffer overfits its
+    critics to those few thousand transitions within a few hundred gradient steps, and
+    its policy collapses (measured on the flat-track walker: flat return 280 to below -80
+    after 10k steps, with or without the Adam moments, at 1 or 0.1 gradient steps per env
+    step). With its old transitions still in the buffer it adapts instead.
+    ``config.buffer_size`` must equal the saved buffer's capacity.
+    """
+    path = Path(path)
+    agent = load_pretrained(path, config, seed)
+    state = _read_state(path)
+    optimisers = [("actor_optim", agent.actor_optim), ("critic_optim", agent.critic_optim)]
+    if agent.alpha_optim is not None and state["alpha_optim"] is not None:
+        optimisers.append(("alpha_optim", agent.alpha_optim))
+    for key, optimiser in optimisers:
+        optimiser.load_state_dict(state[key])
+        for group in optimiser.param_groups:
+            group["lr"] = config.lr  # the saved groups carry the pretraining's rate
+    if (path / BUFFER_FILE).is_file():
+        buffer = ReplayBuffer.load(path / BUFFER_FILE)
+        if buffer.capacity != config.buffer_size:
+            raise ValueError(
+                f"{path}: the saved replay buffer holds {buffer.capacity} transitions, the "
+                f"config's buffer_size is {config.buffer_size}: make them equal"
+            )
+        if (buffer.obs_dim, buffer.act_dim) != (agent.obs_dim, agent.act_dim):
+            raise ValueError(f"{path}: the saved replay buffer is for other dimensions")
+        agent.buffer = buffer
+    return agent

@@ -21,7 +21,13 @@ TINY_PRETRAIN = dataclasses.replace(
     train_freq=8,
     gradient_steps=8,
 )
-SAC = {"hidden_sizes": [16, 16], "batch_size": 32, "buffer_size": 2_000, "auto_entropy": True}
+SAC = {
+    "hidden_sizes": [16, 16],
+    "batch_size": 32,
+    "buffer_size": 2_000,
+    "auto_entropy": True,
+    "lr": 3e-4,
+}
 
 
 @pytest.fixture(scope="module")
@@ -34,7 +40,7 @@ def pretrained(tmp_path_factory):
 
 def test_pretraining_writes_the_networks_and_its_record(pretrained):
     out, record = pretrained
-    assert (out / "agent.pt").is_file() and not (out / "buffer.npz").exists()
+    assert (out / "agent.pt").is_file() and (out / "buffer.npz").is_file()
     saved = json.loads((out / "pretrain.json").read_text())
     assert saved == json.loads(json.dumps(record))
     assert [e[0] for e in saved["evals"]] == [0, 200, 400]
@@ -48,9 +54,15 @@ def test_a_walker_learner_starts_from_the_pretrained_networks(pretrained):
     saved = torch.load(out / "agent.pt", weights_only=True)
     for name, value in saved["actor"].items():
         assert torch.equal(learner.agent.actor.state_dict()[name], value)
-    # Already a walker: no random warm-up, and the learned alpha carries over.
-    assert learner.agent.config.random_steps == 0
-    assert learner.agent.alpha == pytest.approx(record["final_alpha"])
+    # Already a walker: no random warm-up; alpha, the Adam moments and the replay buffer
+    # carry over (a fresh small buffer makes a trained SAC agent collapse), the run's
+    # learning rate and counters rule.
+    agent = learner.agent
+    assert agent.config.random_steps == 0
+    assert agent.alpha == pytest.approx(record["final_alpha"])
+    assert len(agent.buffer) == 400 and (agent.env_steps, agent.grad_steps) == (0, 0)
+    assert agent.critic_optim.state_dict()["state"] != {}
+    assert {g["lr"] for g in agent.actor_optim.param_groups} == {agent.config.lr}
     fresh = WalkerLearner(LearnerSpec("walker-default", seed=3, sac=SAC))
     assert not torch.equal(fresh.agent.actor.weights[0], learner.agent.actor.weights[0])
 
@@ -60,6 +72,11 @@ def test_a_walker_learner_starts_from_the_pretrained_networks(pretrained):
     [
         (LearnerSpec("walker-short", 0, sac=SAC), ValueError, "trained with the default body"),
         (LearnerSpec("walker-default", 0, sac={}), ValueError, r"\(16, 16\).*\(400, 300\)"),
+        (
+            LearnerSpec("walker-default", 0, sac={**SAC, "buffer_size": 999}),
+            ValueError,
+            "holds 2000 transitions.*buffer_size is 999",
+        ),
     ],
 )
 def test_a_mismatched_pretrained_walker_is_refused(pretrained, spec, error, message):
@@ -70,3 +87,12 @@ def test_a_mismatched_pretrained_walker_is_refused(pretrained, spec, error, mess
 def test_an_unknown_pretrained_walker_names_the_shipped_ones():
     with pytest.raises(FileNotFoundError, match=r"no-such-walker.*shipped"):
         resolve_pretrained("no-such-walker")
+
+
+def test_the_notice_says_where_walkers_start_from(pretrained):
+    from orchestration.cli_run import pretrained_notice
+
+    notice = pretrained_notice(str(pretrained[0]))
+    assert notice.startswith("every walker starts from a pretrained walker, not from scratch")
+    assert "default walker, 400 steps on the flat track" in notice
+    assert "python -m student_worker.pretrain --walker default --steps 400 --seed 0" in notice
