@@ -33,6 +33,7 @@ from __future__ import annotations
 import copy
 import math
 import os
+import warnings
 from collections.abc import Sequence
 from pathlib import Path
 from typing import Any
@@ -95,6 +96,16 @@ class SACAgent:
 
         self.device = torch.device(config.device)
         self.compute_dtype = torch.bfloat16 if config.precision == "bf16" else torch.float32
+        if config.precision == "bf16":
+            from student_worker.hardware import bf16_is_native, describe
+
+            if not bf16_is_native(config.device):
+                warnings.warn(
+                    f"precision='bf16' on {describe(config.device)}: without native bf16 "
+                    "units the gradient steps run 2-3x slower than fp32",
+                    RuntimeWarning,
+                    stacklevel=2,
+                )
 
         streams = np.random.SeedSequence(seed).spawn(5)
         init_seq, update_seq, act_seq, sample_seq, explore_seq = streams

@@ -1,0 +1,41 @@
+"""CPU feature detection: bf16 counts as native only with AMX-BF16 or AVX512-BF16."""
+
+from __future__ import annotations
+
+import warnings
+
+import pytest
+
+from student_worker import hardware
+from tests.student_worker.sac_helpers import tiny_agent
+
+
+@pytest.mark.parametrize(
+    ("flags", "native"),
+    [
+        ({"avx2", "fma"}, False),
+        ({"avx2", "avx512f", "avx512bw"}, False),  # AVX-512 alone: emulated, 2-3x slower
+        ({"avx512f", "avx512_bf16"}, True),
+        ({"avx512f", "amx_tile", "amx_bf16"}, True),
+    ],
+)
+def test_bf16_is_native_only_with_bf16_units(monkeypatch, flags, native):
+    monkeypatch.setattr(hardware, "cpu_flags", lambda: frozenset(flags))
+    assert hardware.bf16_is_native("cpu") is native
+    assert ("no native bf16" in hardware.describe()) is not native
+
+
+def test_this_machine_is_described_with_its_model():
+    line = hardware.describe()
+    assert hardware.cpu_model() in line and "bf16" in line
+
+
+def test_bf16_without_native_units_warns_that_it_is_slower(monkeypatch):
+    monkeypatch.setattr(hardware, "cpu_flags", lambda: frozenset({"avx2"}))
+    with pytest.warns(RuntimeWarning, match="without native bf16"):
+        tiny_agent(precision="bf16")
+    monkeypatch.setattr(hardware, "cpu_flags", lambda: frozenset({"amx_bf16"}))
+    with warnings.catch_warnings():
+        warnings.simplefilter("error")
+        tiny_agent(precision="bf16")
+        tiny_agent(precision="fp32")
