@@ -21,6 +21,7 @@ prior learned on one student does not fit another exactly:
 from __future__ import annotations
 
 import itertools
+import math
 from collections.abc import Sequence
 from dataclasses import dataclass
 from typing import Any
@@ -88,9 +89,38 @@ class ToyStudent:
         self.competence = np.zeros((self.config.cells_per_dim,) * self.dim, dtype=np.int64)
         # Offsets to the "previous" neighbours: each index equal or one less, not all equal.
         self._previous = [o for o in itertools.product((0, -1), repeat=self.dim) if any(o)]
+        # The same arithmetic on Python floats, for cell_of: a numpy call on two numbers
+        # costs more than the whole episode.
+        self._low_list: list[float] = self.low.tolist()
+        self._width_list: list[float] = (self.high - self.low).tolist()
+        source_axes, axis_maps = self._axis_maps
+        self._grid_axes = [(source_axes[d], axis_maps[d].tolist()) for d in range(self.dim)]
+        self._neighbours: dict[tuple[int, ...], list[tuple[int, ...]]] = {}
 
     def cell_of(self, task: Sequence[float] | np.ndarray) -> tuple[int, ...]:
         """Grid coordinates (after the transform) of the cell holding ``task``."""
+        values: list[float] | None = None
+        if isinstance(task, np.ndarray):
+            values = task.tolist() if task.ndim == 1 else None
+        else:
+            try:
+                values = [float(x) for x in task]
+            except (TypeError, ValueError):
+                values = None
+        n = self.config.cells_per_dim
+        if values is not None and len(values) == self.dim:
+            raw = []
+            for value, low, width in zip(values, self._low_list, self._width_list, strict=True):
+                # Bit for bit what numpy computes: (task - low) / (high - low) * n, floored.
+                scaled = (float(value) - low) / width * n
+                if not math.isfinite(scaled):
+                    return self._cell_of_array(task)
+                index = math.floor(scaled)
+                raw.append(0 if index < 0 else n - 1 if index >= n else index)
+            return tuple(grid[raw[source]] for source, grid in self._grid_axes)
+        return self._cell_of_array(task)
+
+    def _cell_of_array(self, task: Sequence[float] | np.ndarray) -> tuple[int, ...]:
         unit = (np.asarray(task, dtype=np.float64) - self.low) / (self.high - self.low)
         n = self.config.cells_per_dim
         raw = np.clip(np.floor(unit * n).astype(np.int64), 0, n - 1)
@@ -103,9 +133,11 @@ class ToyStudent:
     def episode(self, task: Sequence[float] | np.ndarray) -> float:
         """Practise ``task`` once; return the episode's return."""
         cell = self.cell_of(task)
+        competence = int(self.competence[cell])
         if self._can_learn(cell):
-            self.competence[cell] = min(self.competence[cell] + 1, self.config.max_competence)
-        reward = float(self.competence[cell]) / self.config.max_competence
+            competence = min(competence + 1, self.config.max_competence)
+            self.competence[cell] = competence
+        reward = float(competence) / self.config.max_competence
         if self.config.reward_noise > 0:
             reward += float(self._noise_rng.normal(0.0, self.config.reward_noise))
         return reward
@@ -113,11 +145,17 @@ class ToyStudent:
     def _can_learn(self, cell: tuple[int, ...]) -> bool:
         if not any(cell):
             return True
-        for offset in self._previous:
-            neighbour = tuple(c + o for c, o in zip(cell, offset, strict=True))
-            if min(neighbour) >= 0 and self.competence[neighbour] >= self.config.mastery_threshold:
-                return True
-        return False
+        neighbours = self._neighbours.get(cell)
+        if neighbours is None:
+            neighbours = []
+            for offset in self._previous:
+                neighbour = tuple(c + o for c, o in zip(cell, offset, strict=True))
+                if min(neighbour) >= 0:
+                    neighbours.append(neighbour)
+            self._neighbours[cell] = neighbours
+        threshold = self.config.mastery_threshold
+        competence = self.competence
+        return any(competence[neighbour] >= threshold for neighbour in neighbours)
 
     def score(self) -> float:
         """% of cells mastered (competence above the mastery threshold)."""

@@ -39,10 +39,13 @@ The worker checkpoints right after receiving the first task to keep the window s
 from __future__ import annotations
 
 import json
+import math
 import os
 import socket
+import sys
 import time
 from dataclasses import dataclass, field
+from json.encoder import encode_basestring_ascii as _json_string
 from pathlib import Path
 from typing import Any
 
@@ -292,7 +295,7 @@ class _Loop:
         # next row does not continue a torn line.
         for name in (JOURNAL, METRICS):
             _cut_torn_tail(worker.run_dir / name)
-        self.journal = (worker.run_dir / JOURNAL).open("a")
+        self.journal = _AppendOnly(worker.run_dir / JOURNAL)
         self.metrics = (worker.run_dir / METRICS).open("a")
         self.started = time.time()
         self._progress_at = 0.0
@@ -357,15 +360,9 @@ class _Loop:
             reward, steps = self.learner.run_episode(task)
             state["episodes"] += 1
             state["used"] += steps
-            row = {
-                "n": state["episodes"],
-                "task_id": pending["task_id"],
-                "task": pending["task"],
-                "reward": reward,
-                "steps": steps,
-            }
-            self.journal.write(json.dumps(row) + "\n")
-            self.journal.flush()
+            n, task_id = state["episodes"], pending["task_id"]
+            # The row is with the OS before its report goes out (the protocol above).
+            self.journal.append(_journal_line(n, task_id, pending["task"], reward, steps))
             self._report(pending["task_id"], reward, pending["task"])
             self._after_episode()
         self._finish(stop_at)
@@ -429,11 +426,49 @@ class _Loop:
             self.scalars.close()
 
 
+class _AppendOnly:
+    """A file that rows are appended to with one ``write`` system call each: when
+    :meth:`append` returns, the row is with the OS (it survives the process being killed)."""
+
+    def __init__(self, path: Path) -> None:
+        self._fd = os.open(path, os.O_WRONLY | os.O_APPEND | os.O_CREAT, 0o666)
+
+    def append(self, data: bytes) -> None:
+        view = memoryview(data)
+        while view:
+            view = view[os.write(self._fd, view) :]
+
+    def close(self) -> None:
+        os.close(self._fd)
+
+
+def _journal_line(n: int, task_id: str, task: list[float], reward: float, steps: int) -> bytes:
+    """The journal row ``json.dumps({n, task_id, task, reward, steps}) + "\\n"``, byte for
+    byte, formatted directly for the usual types (the toy writes thousands a second)."""
+    plain = (
+        type(n) is int
+        and type(steps) is int
+        and type(task_id) is str
+        and type(reward) is float
+        and math.isfinite(reward)
+        and all(type(x) is float and math.isfinite(x) for x in task)
+    )
+    if not plain:
+        row = {"n": n, "task_id": task_id, "task": task, "reward": reward, "steps": steps}
+        return (json.dumps(row) + "\n").encode()
+    values = ", ".join([repr(x) for x in task])
+    return (
+        f'{{"n": {n}, "task_id": {_json_string(task_id)}, "task": [{values}], '
+        f'"reward": {reward!r}, "steps": {steps}}}\n'
+    ).encode()
+
+
 def _ray_node_id() -> str | None:
     """The Ray node this worker runs on (None outside Ray)."""
+    ray = sys.modules.get("ray")  # not imported: not in Ray (and importing it takes a second)
+    if ray is None:
+        return None
     try:
-        import ray
-
         if ray.is_initialized():
             return str(ray.get_runtime_context().get_node_id())
     except Exception:  # Ray is optional for the worker loop itself

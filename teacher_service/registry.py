@@ -543,13 +543,19 @@ class Registry:
         return task
 
     def sample_task_nowait(
-        self, classroom_id: str, student_id: str, blocking: bool = True, request_id: str = ""
+        self,
+        classroom_id: str,
+        student_id: str,
+        blocking: bool = True,
+        request_id: str = "",
+        wake: bool = True,
     ) -> tuple[IssuedTask, Ticket]:
         """Issue a task; acknowledge it only once the returned ticket is committed.
 
         A ``request_id`` seen among the student's last 1,024 gets the task issued for it
         then (a retry), not a new one. With ``blocking=False``, raise :class:`Busy`
-        rather than wait for the student.
+        rather than wait for the student. ``wake=False``: the caller commits the ticket
+        itself (:meth:`Store.commit_pending`) instead of waking the committer thread.
         """
         self._check_usable()
         if request_id:
@@ -561,10 +567,10 @@ class Registry:
             if earlier is not None:
                 # Acknowledge once the original issue is durable (a barrier behind it).
                 again = IssuedTask(earlier.task_id, earlier.values.copy())
-                return again, self.store.submit([])
+                return again, self.store.submit([], wake)
             self._check_room(student)
             task, op = student.issue(request_id)
-            ticket = self._submit(student, [op])
+            ticket = self.store.submit([op], wake)
         return task, ticket
 
     def report_episode(
@@ -592,12 +598,14 @@ class Registry:
         task: Sequence[float] | None = None,
         next_task: bool = False,
         blocking: bool = True,
+        wake: bool = True,
     ) -> tuple[ReportAck, Ticket]:
         """:meth:`report_episode` without waiting for the commit: acknowledge ``ack`` only
         once the returned ticket is committed (:meth:`check_committed`).
 
         With ``blocking=False``, raise :class:`Busy` (having changed nothing) rather than
         wait for the student's lock or run a slow step: a refit, or a snapshot.
+        ``wake`` as for :meth:`sample_task_nowait`.
         """
         self._check_usable()
         student = self._student(classroom_id, student_id, load=blocking)
@@ -615,7 +623,7 @@ class Registry:
                     )
                 # A retry of a report already applied: acknowledge once it is durable,
                 # i.e. once a barrier queued behind the original write has committed.
-                ticket = self.store.submit([])
+                ticket = self.store.submit([], wake)
                 answered = student.answers.get(n)
                 nxt = None
                 if next_task and answered is not None and answered in student.outstanding:
@@ -641,7 +649,7 @@ class Registry:
                 student.since_snapshot += len(ops)
                 if changed or self._snapshot_due(student):
                     ops.append(student.snapshot_op())
-                ticket = self._submit(student, ops)
+                ticket = self.store.submit(ops, wake)
                 ack = ReportAck(False, student.teacher.episodes, changed, nxt)
                 if changed:
                     self._notify_watchers(student)
@@ -792,9 +800,6 @@ class Registry:
         if self._failed is not None:
             raise UnavailableError(f"the teacher service lost its store: {self._failed}")
 
-    def _submit(self, student: _Student, ops: list[Op]) -> Ticket:
-        return self.store.submit(ops)
-
     def _new_teacher(
         self, classroom: ClassroomSpec, spec: TeacherSpec, prior: dict[str, Any] | None
     ) -> Teacher:
@@ -850,6 +855,8 @@ def task_id_of(student: _Student, n: int) -> str:
 def _check_same_task(
     student: _Student, task_id: str, issued: np.ndarray, reported: Sequence[float]
 ) -> None:
+    if list(reported) == issued.tolist():
+        return  # the very task issued (inside the box): the common case, checked cheaply
     space = student.teacher.space
     checked = space.validate_task(reported)  # names wrong dimensions / out-of-box values
     if not np.allclose(checked, issued, rtol=1e-9, atol=1e-12):

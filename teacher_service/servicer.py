@@ -4,8 +4,10 @@ Two layers. :class:`TeacherServicer` holds the plain (blocking) method bodies; t
 asyncio server runs them on a thread pool. :class:`EpisodeServicer` adds the hot paths
 (``RunEpisodes``, ``ReportEpisode``, ``SampleTask``) and ``WatchCurriculum`` as
 coroutines: a report is applied right on the event loop (tens of microseconds, no thread
-hand-off) and its acknowledgement awaits the store's group commit; only a report that
-would block (its student busy, a refit or a snapshot due) goes to the thread pool.
+hand-off) and its acknowledgement awaits the store's group commit, which (with
+``sync="normal"``) also runs on the loop, once per loop iteration for every write of that
+iteration; only a report that would block (its student busy, a refit or a snapshot due)
+goes to the thread pool.
 
 No status codes here: whatever the registry or a converter raises is mapped by
 :func:`teacher_service.errors.status_for`, applied to every method in
@@ -124,23 +126,44 @@ class EpisodeServicer:
         self.stopping = stopping
         self._wakeups = _Wakeups()
         self._idle_streams: set[asyncio.Task[Any]] = set()
+        self.commit_on_loop = registry.store.sync == "normal"
+        """Commit the loop's writes on the loop itself, once per loop iteration (see
+        :meth:`committed`); with ``sync="full"`` (an fsync per commit) the committer
+        thread does it, so that the loop never waits for the disk."""
+        self._flush_due = False
 
     async def committed(self, ticket: Ticket) -> None:
-        """Wait (without blocking the loop) until ``ticket``'s write is committed."""
+        """Wait (without blocking the loop) until ``ticket``'s write is committed.
+
+        With :attr:`commit_on_loop`, the first write of a loop iteration schedules one
+        group commit at the end of that iteration (after every report that arrived with
+        it was applied): a write to SQLite's WAL, tens of microseconds, and no hand-off
+        to the committer thread and back (two thread wake-ups per report). If another
+        thread commits at that moment, it takes these writes too, or leaves them to the
+        committer thread.
+        """
         if not ticket.done:
             loop = asyncio.get_running_loop()
             done = loop.create_future()
             ticket.add_done_callback(partial(self._wakeups.add, done))
+            if self.commit_on_loop and not self._flush_due:
+                self._flush_due = True
+                loop.call_soon(self._flush)
             # No timeout here (a timer per report costs more than the report): a commit
             # that fails finishes its ticket with the error, and the client's deadline
             # bounds the rest.
             await done
         self.registry.check_committed(ticket)
 
+    def _flush(self) -> None:
+        self._flush_due = False
+        self.registry.store.commit_pending()
+
     async def sample(self, classroom_id: str, student_id: str, request_id: str = "") -> IssuedTask:
         args = (classroom_id, student_id)
+        wake = not self.commit_on_loop
         try:
-            task, ticket = self.registry.sample_task_nowait(*args, False, request_id)
+            task, ticket = self.registry.sample_task_nowait(*args, False, request_id, wake)
         except Busy:
             sample = self.registry.sample_task
             return await in_thread(self.slow_steps, sample, *args, request_id)
@@ -159,7 +182,9 @@ class EpisodeServicer:
         """``registry.report_episode(...)``: inline if it cannot block, else in a thread."""
         args = (classroom_id, student_id, task_id, reward, task, next_task)
         try:
-            ack, ticket = self.registry.report_episode_nowait(*args, blocking=False)
+            ack, ticket = self.registry.report_episode_nowait(
+                *args, blocking=False, wake=not self.commit_on_loop
+            )
         except Busy:
             return await in_thread(self.slow_steps, self.registry.report_episode, *args)
         await self.committed(ticket)
@@ -301,6 +326,8 @@ async def in_thread(executor: Executor, function: Callable[..., T], *args: Any) 
 class _Wakeups:
     """Resolve futures of the event loop from the committing thread, one wake-up per batch.
 
+    (A commit that ran on the loop itself resolves its futures at once.)
+
     A group commit finishes many tickets at once; instead of one ``call_soon_threadsafe``
     (a self-pipe write and a loop wake-up) per ticket, the first ticket of a batch
     schedules one drain that resolves every future queued by then.
@@ -311,6 +338,11 @@ class _Wakeups:
         self._ready: list[asyncio.Future[None]] = []
 
     def add(self, done: asyncio.Future[None]) -> None:
+        if asyncio.events._get_running_loop() is done.get_loop():
+            # Committed on the loop itself (commit_on_loop): resolve it right here.
+            if not done.done():
+                done.set_result(None)
+            return
         with self._lock:
             self._ready.append(done)
             if len(self._ready) > 1:

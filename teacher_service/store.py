@@ -17,7 +17,8 @@ What is stored (schema version 3):
   it, so replay never re-runs a refit; and one every ``snapshot_every`` events.
 
 Writes are *group-committed*: whichever waiting request thread (or the committer thread
-of the asyncio server) holds the lead takes every pending write, runs them in one
+of the asyncio server, or its event loop: :meth:`Store.commit_pending`) holds the lead
+takes every pending write, runs them in one
 transaction (should one write fail, the batch is rolled back and re-run one transaction
 per write, so that a bad write fails alone) and only then wakes their callers. A caller
 acknowledges nothing before its ticket is done (:meth:`Ticket.wait`, or its callback).
@@ -329,21 +330,35 @@ class Store:
 
     # -- writing -------------------------------------------------------------------
 
-    def submit(self, ops: list[Op]) -> Ticket:
+    def submit(self, ops: list[Op], wake: bool = True) -> Ticket:
         """Queue ``ops`` to run in order, atomically; the caller must :meth:`Ticket.wait`.
 
         Writes commit in the order they were submitted; an empty ``ops`` is a barrier
-        (done once everything submitted before it is committed).
+        (done once everything submitted before it is committed). ``wake=False`` leaves
+        the committer thread asleep: the caller promises :meth:`commit_pending` soon.
         """
         ticket = Ticket(self, ops)
         with self._lock:
             closed = self._closed
             if not closed:
                 self._pending.append(ticket)
-                self._work.notify()
+                if wake:
+                    self._work.notify()
         if closed:
             ticket._finish(StoreError("the store is closed"))
         return ticket
+
+    def commit_pending(self) -> None:
+        """Commit every pending write in this thread, unless a commit runs elsewhere now
+        (that one hands what is left to the next leader or the committer thread)."""
+        with self._lock:
+            if self._committing or not self._pending:
+                return
+            self._committing = True
+        try:
+            self._lead()
+        except Exception:  # already reported to the batch's callers
+            pass
 
     def write(self, ops: list[Op], timeout: float | None = None) -> None:
         self.submit(ops).wait(timeout)
@@ -370,7 +385,8 @@ class Store:
                     successor._event.set()
                 else:
                     self._committing = False
-                    self._work.notify()  # the committer, if writes arrived meanwhile
+                    if self._pending:
+                        self._work.notify()  # the committer: writes arrived meanwhile
 
     def _commit(self, batch: list[Ticket]) -> None:
         """One transaction for the whole batch; if it fails, one per write to isolate it."""

@@ -88,3 +88,29 @@ def test_config_validation():
         ToyStudentConfig(cells_per_dim=1)
     with pytest.raises(ValueError, match="low < high"):
         ToyStudent([0, 1], [1, 1], seed=0)
+
+
+@pytest.mark.parametrize("transform", ["none", "flip", "shuffle"])
+def test_cells_match_the_numpy_arithmetic_everywhere(transform):
+    """The per-episode cell look-up (Python floats) agrees with numpy's computation on
+    any task: inside, on cell edges, on the box's faces, outside, in 2-D and 3-D."""
+    rng = np.random.default_rng(7)
+    for low, high, cells in (([0, 0], [3, 6], 10), ([-1, 10, 0], [1, 20, 0.3], 7)):
+        config = ToyStudentConfig(cells_per_dim=cells, grid_transform=transform)
+        student = ToyStudent(low, high, seed=3, config=config)
+        width = np.asarray(high, dtype=np.float64) - np.asarray(low, dtype=np.float64)
+        edges = np.asarray(low) + np.outer(np.arange(cells + 1) / cells, width)
+        tasks = [
+            *rng.uniform(np.asarray(low) - width, np.asarray(high) + width, (500, len(low))),
+            *edges,
+            *np.nextafter(edges, -np.inf),
+            np.asarray(low, dtype=np.float64),
+            np.asarray(high, dtype=np.float64),
+        ]
+        for task in tasks:
+            expected = student._cell_of_array(task)
+            assert student.cell_of(task) == expected
+            assert student.cell_of(task.tolist()) == expected
+            assert student.cell_of(task.astype(np.float32)) == student._cell_of_array(
+                task.astype(np.float32)
+            )

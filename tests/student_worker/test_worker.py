@@ -78,6 +78,29 @@ def test_a_run_reports_every_episode_once_and_scores_on_schedule(service, port, 
     assert [row["n"] for row in journal] == list(range(1, 601))
     assert len({row["task_id"] for row in journal}) == 600
     assert [row["used"] for row in read_metrics(tmp_path / "a")] == list(range(0, 601, 100))
+    # Every row is the JSON of {n, task_id, task, reward, steps}, one per line.
+    lines = (tmp_path / "a" / JOURNAL).read_text().splitlines()
+    assert lines == [json.dumps(row) for row in journal]
+    assert list(journal[0]) == ["n", "task_id", "task", "reward", "steps"]
+
+
+@pytest.mark.parametrize(
+    "row",
+    [
+        (1, "t3.17", [0.1, 5.999999999999999], 0.7, 1),
+        (12, "t1.0", [-0.0, 1e-300, 3.0], 1.0, 1),
+        (7, "t2.5", [1.5, 2.5], float("nan"), 1),  # JSON's NaN, as json.dumps writes it
+        (7, "t2.5", [1.5, float("inf")], -0.0, 1),
+        (2, "t2.5", [np.float64(1.25), 2.0], np.float64(-17.5), 1600),  # SAC's types
+        (3, 'odd "id" é', [0.5], 0.25, 2),
+    ],
+)
+def test_journal_rows_are_the_json_of_the_row(row):
+    from student_worker.worker import _journal_line
+
+    n, task_id, task, reward, steps = row
+    expected = {"n": n, "task_id": task_id, "task": task, "reward": reward, "steps": steps}
+    assert _journal_line(*row) == (json.dumps(expected) + "\n").encode()
 
 
 def test_resume_replays_the_journal_and_matches_an_uninterrupted_run(service, port, tmp_path):

@@ -83,3 +83,93 @@ def test_watch_ends_at_its_deadline() -> None:
         views = list(client.watch_curriculum("room", "s", timeout=1.0))
         assert len(views) == 1 and views[0].state.algorithm == "random"
         assert time.monotonic() - t0 < 5
+
+
+def _train(client: TeacherClient, student: str, episodes: int) -> list[list[float]]:
+    with client.episodes("room", student) as stream:
+        task = stream.first()
+        tasks = [task.values.tolist()]
+        for _ in range(episodes - 1):
+            task = stream.report(task.task_id, reward_of(task.values))
+            tasks.append(task.values.tolist())
+    return tasks
+
+
+def test_a_stream_works_the_same_from_any_thread_and_inside_an_event_loop(
+    tmp_path: Path,
+) -> None:
+    """The main thread streams on a private asyncio loop, other threads and code already
+    inside an event loop (a notebook) on the blocking channel: the same tasks either
+    way, one stream after another, and the service counts every report once."""
+    import asyncio
+    import threading
+
+    with running_service(db=str(tmp_path / "service.db")) as (_, client):
+        client.create_classroom("room", [0, 0], [3, 6], reward_range=(0, 1))
+        for name in ("main", "again", "thread", "loop"):
+            client.add_student("room", name, "alp-gmm", seed=5, hyperparameters=FAST)
+        seen = {"main": _train(client, "main", 50), "again": _train(client, "again", 50)}
+
+        def in_thread() -> None:
+            with TeacherClient(client.address) as own:
+                seen["thread"] = _train(own, "thread", 50)
+
+        thread = threading.Thread(target=in_thread)
+        thread.start()
+        thread.join(60)
+
+        async def in_loop() -> list[list[float]]:
+            return _train(client, "loop", 50)
+
+        seen["loop"] = asyncio.run(in_loop())
+        local = make_teacher("alp-gmm", [0, 0], [3, 6], seed=5, reward_range=(0, 1), **FAST)
+        expected = []
+        for _ in range(50):
+            task = local.sample_task()
+            expected.append(task.tolist())
+            local.update(task, reward_of(task))
+        assert all(tasks == expected for tasks in seen.values()), seen.keys()
+        for name in seen:
+            assert client.get_student("room", name).episodes == 49
+
+
+def test_a_service_that_fsyncs_acknowledges_from_its_committer_thread(tmp_path: Path) -> None:
+    """With ``sync="full"`` the commits run off the event loop; streams from several
+    threads get answers, and a restart continues every student exactly."""
+    import threading
+
+    db = str(tmp_path / "service.db")
+    server, port = create_server("127.0.0.1:0", db=db, sync="full")
+    server.start()
+    address = f"127.0.0.1:{port}"
+    with TeacherClient(address) as client:
+        client.create_classroom("room", [0, 0], [3, 6], reward_range=(0, 1))
+        for i in range(4):
+            client.add_student("room", f"s{i}", "alp-gmm", seed=i, hyperparameters=FAST)
+        seen: dict[int, list[list[float]]] = {}
+
+        def train(i: int) -> None:
+            with TeacherClient(address) as own:
+                seen[i] = _train(own, f"s{i}", 40)
+
+        threads = [threading.Thread(target=train, args=(i,)) for i in range(4)]
+        for thread in threads:
+            thread.start()
+        for thread in threads:
+            thread.join(60)
+        assert sorted(seen) == [0, 1, 2, 3]
+    server.stop(grace=1.0)
+    server, port = create_server("127.0.0.1:0", db=db, sync="full")
+    server.start()
+    with TeacherClient(f"127.0.0.1:{port}") as client:
+        for i in range(4):
+            local = make_teacher("alp-gmm", [0, 0], [3, 6], seed=i, reward_range=(0, 1), **FAST)
+            for task in seen[i][:-1]:
+                np.testing.assert_array_equal(local.sample_task(), task)
+                local.update(np.asarray(task), reward_of(np.asarray(task)))
+            assert client.get_student("room", f"s{i}").episodes == 39
+            # The last task issued is still outstanding; a new one continues the run.
+            np.testing.assert_array_equal(local.sample_task(), seen[i][-1])
+            with client.episodes("room", f"s{i}") as stream:
+                np.testing.assert_array_equal(stream.first().values, local.sample_task())
+    server.stop(grace=1.0)
