@@ -186,3 +186,31 @@ def test_reading_a_live_journal_never_changes_it(tmp_path):
         assert read_metrics(run_dir) == []
         journal.write((row[20:] + "\n").encode())
     assert path.read_text() == row + "\n" + row + "\n"  # both rows, intact
+
+
+def test_a_toy_paper_first_run_has_twenty_gmms_to_distil(service, port, tmp_path):
+    """toy-paper's first run (K/2 episodes of ALP-GMM at rho = 10%, its grid) exports a
+    prior of 20 GMMs, as the paper's first runs hold, and IN keeps most of them."""
+    from orchestration.cli_run import load_preset
+    from teacher_service.teachers.prior import Prior
+
+    spec = load_preset("toy-paper")
+    assert spec.half >= 5000
+    _, client = service
+    client.add_student("toy", "first", "alp-gmm", seed=3, hyperparameters={"rho": 0.1})
+    config = WorkerConfig(
+        run_dir=str(tmp_path / "first"),
+        teacher_address=f"127.0.0.1:{port}",
+        classroom_id="toy",
+        student_id="first",
+        learner=LearnerSpec("toy", seed=7, toy=spec.toy),
+        budget=spec.budget,
+        eval_every=spec.eval_every,
+        checkpoint_every=spec.checkpoint_every,
+        milestone_at=spec.half,
+    )
+    result = StudentWorker(1, False).run(config, spec.half)
+    assert result.episodes == spec.half
+    prior = Prior.from_dict(json.loads((tmp_path / "first" / PRIOR).read_text()))
+    assert len(prior.gmms) == 20
+    assert len(prior.niches(0.1)) >= 10
