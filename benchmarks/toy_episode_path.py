@@ -321,6 +321,9 @@ def main() -> None:
                 else:
                     result["echo"] = measure_echo(args.workers, args.episodes)
             result["ratio"] = result["toy"]["episodes_per_s"] / result["echo"]["episodes_per_s"]
+            toy_cpu = result["toy"]["server_cpu_us"] + result["toy"]["client_cpu_us"]
+            echo_cpu = result["echo"]["server_cpu_us"] + result["echo"]["client_cpu_us"]
+            result["cpu_ratio"] = toy_cpu / echo_cpu
             rounds.append(result)
             toy, echo = result["toy"], result["echo"]
             print(
@@ -328,10 +331,12 @@ def main() -> None:
                 f"(service {toy['server_cpu_us']:.0f} us, worker {toy['client_cpu_us']:.0f} us "
                 f"CPU per episode); echo {echo['episodes_per_s']:,.0f} round trips/s "
                 f"(server {echo['server_cpu_us']:.0f} us, client {echo['client_cpu_us']:.0f} us); "
-                f"ratio {result['ratio']:.3f}"
+                f"ratio {result['ratio']:.3f} (CPU per episode / per round trip: "
+                f"{result['cpu_ratio']:.2f})"
             )
     library = measure_library(args.episodes)
     ratio = statistics.median(r["ratio"] for r in rounds)
+    cpu_ratio = statistics.median(r["cpu_ratio"] for r in rounds)
 
     def median(part: str, key: str) -> float:
         return statistics.median(r[part][key] for r in rounds)
@@ -356,11 +361,21 @@ def main() -> None:
         f"{library['cpu_us']:.0f} |"
     )
     print(f"ratio toy path / echo: {ratio:.3f} (median of {len(rounds)} rounds)")
+    print(
+        f"CPU per toy episode / CPU per echo round trip: {cpu_ratio:.2f} "
+        "(all processes; less sensitive to other load than the rates)"
+    )
     print(f"load average after: {' '.join(f'{x:.2f}' for x in os.getloadavg())}")
     if args.json:
         args.json.write_text(
             json.dumps(
-                {"cpu": _cpu_model(), "rounds": rounds, "library": library, "ratio": ratio},
+                {
+                    "cpu": _cpu_model(),
+                    "rounds": rounds,
+                    "library": library,
+                    "ratio": ratio,
+                    "cpu_ratio": cpu_ratio,
+                },
                 indent=1,
             )
         )

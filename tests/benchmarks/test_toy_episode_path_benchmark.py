@@ -26,6 +26,7 @@ def test_quick_run_prints_the_cpu_the_rates_and_the_ratio(tmp_path: Path) -> Non
     assert re.search(r"^\| toy worker \+ teacher service \| [\d,]+ episodes \|", text, re.M)
     assert re.search(r"^\| gRPC echo \(reference\) \| [\d,]+ round trips \|", text, re.M)
     assert re.search(r"^ratio toy path / echo: \d+\.\d{3}", text, re.M), text
+    assert re.search(r"^CPU per toy episode / CPU per echo round trip: \d+\.\d\d", text, re.M)
     data = json.loads(out.read_text())
     toy = data["rounds"][0]["toy"]
     # Every episode of both workers went through the service: 2 x 300.
