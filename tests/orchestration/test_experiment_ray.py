@@ -208,13 +208,15 @@ def test_an_interrupted_classroom_run_resumes_where_it_stopped(tmp_path, referen
     command += ["--out", str(out), "--num-cpus", "2"]
     driver = subprocess.Popen(command, stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
     try:
-        _wait_for_rows(out / "runs" / "random.s00", 1200)
+        # Early in the 3,000-episode run: toy episodes take well under a millisecond, so a
+        # later signal can land after a loaded machine's poll has already missed the run.
+        _wait_for_rows(out / "runs" / "random.s00", 300)
         driver.send_signal(signal.SIGINT)
         assert driver.wait(timeout=120) == 130
     finally:
         driver.kill()
     journal = read_journal(out / "runs" / "random.s00")
-    assert 1200 <= len(journal) < 3000  # stopped mid-run
+    assert 300 <= len(journal) < 3000  # stopped mid-run
     outcome = _run(KILL_SPEC, out)
     assert outcome.ok, outcome.failed
     assert outcome.summary == reference.summary
