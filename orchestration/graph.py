@@ -15,7 +15,7 @@ where it stands to a stop point. Per seed:
 
 So the critical path of a seed is ``first`` (K/2) then one second run (K/2): K, the
 same length as a baseline. All seeding is derived here, once, from the experiment's one
-root seed (ARCHITECTURE.md rule 6).
+root seed.
 """
 
 from __future__ import annotations

@@ -1,6 +1,6 @@
 """Fixed Stump Tracks test sets and the deterministic evaluation that scores a student.
 
-algorithms.md, "Stump Tracks": a task is mastered when the deterministic policy's return
+the reference, "Stump Tracks": a task is mastered when the deterministic policy's return
 exceeds 230; performance is the % of a fixed test set mastered, one episode per task.
 
 * ``uniform-50`` (default): 50 tasks drawn uniformly in the task box with a fixed seed, as
@@ -147,7 +147,7 @@ class EvaluationResult:
 
 
 def episode_seeds(seed: int, n: int) -> list[int]:
-    """One reset seed per test episode, derived from ``seed`` (ARCHITECTURE.md rule 6)."""
+    """One reset seed per test episode, derived from ``seed``."""
     children = np.random.SeedSequence(seed).spawn(n)
     return [int(child.generate_state(1)[0]) for child in children]
 

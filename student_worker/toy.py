@@ -1,4 +1,4 @@
-"""The cheap toy student: a grid of competences (algorithms.md, "The cheap toy student").
+"""The cheap toy student: a grid of competences (the reference, "The cheap toy student").
 
 The task box is cut into ``cells_per_dim`` cells per dimension. Each cell holds a
 competence in 0..100. Practising a task in a cell raises that cell's competence by 1 if it

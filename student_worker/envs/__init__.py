@@ -8,7 +8,7 @@ Importing this package registers the env (once per process)::
     env = gym.make("StumpTracks-v0", walker="short")  # or walker="default"
     obs, info = env.reset(seed=0, options={"stump_height": 1.5, "stump_spacing": 3.0})
 
-``gym.make`` wraps the env in a ``TimeLimit`` of 2000 steps (algorithms.md). The task
+``gym.make`` wraps the env in a ``TimeLimit`` of 2000 steps (the reference). The task
 persists across resets until changed by ``reset(options=...)`` or
 ``env.unwrapped.set_task(h, s)``. See :mod:`student_worker.envs.stump_tracks`.
 """
@@ -57,7 +57,7 @@ __all__ = [
 
 ENV_ID = "StumpTracks-v0"
 MAX_EPISODE_STEPS = 2000
-"""Episode step limit (algorithms.md), applied by ``gym.make`` as a ``TimeLimit``."""
+"""Episode step limit (the reference), applied by ``gym.make`` as a ``TimeLimit``."""
 
 # Guarded so that importlib.reload (or a second import path) does not warn about re-registering.
 if ENV_ID not in gymnasium.registry:

@@ -3,7 +3,7 @@
 Gymnasium's BipedalWalker builds its hull and legs from module constants (``LEG_H``,
 ``HULL_FD``, ...), so two morphologies cannot coexist in one process. Here the same body
 (hull, two legs of two segments, four motorised revolute joints, Gymnasium's joint limits and
-colours) is built from the spec's values, which is all algorithms.md's short walker needs:
+colours) is built from the spec's values, which is all the reference's short walker needs:
 leg segments of 17/30 instead of 34/30, same width.
 """
 

@@ -2,8 +2,8 @@
 
 Everything the stock Gymnasium ``BipedalWalker`` keeps in module constants (leg size,
 terrain step, track length, ...) lives here as plain frozen dataclasses, so that each env
-instance carries its own copy (ARCHITECTURE.md rule 7) and a default and a short walker can
-share one process. Values follow ``/work/shared/reference/algorithms.md``, section "Stump
+instance carries its own copy and a default and a short walker can
+share one process. Values follow the reference code, section "Stump
 Tracks (the parametric BipedalWalker)", and Portelas et al. (2019), "Teacher algorithms for
 curriculum learning of Deep RL in continuously parameterized environments", Section 5.
 """
@@ -31,9 +31,9 @@ __all__ = [
 SCALE = 30.0
 
 STUMP_HEIGHT_RANGE: tuple[float, float] = (0.0, 3.0)
-"""mu_h, the mean stump height in terrain steps (algorithms.md: [0, 3])."""
+"""mu_h, the mean stump height in terrain steps (the reference: [0, 3])."""
 STUMP_SPACING_RANGE: tuple[float, float] = (0.0, 6.0)
-"""delta_s, the flat gap between stumps in world units (algorithms.md: [0, 6])."""
+"""delta_s, the flat gap between stumps in world units (the reference: [0, 6])."""
 
 TASK_LOW = np.array([STUMP_HEIGHT_RANGE[0], STUMP_SPACING_RANGE[0]])
 """Lower corner of the task box, ordered (stump_height, stump_spacing); read-only."""
@@ -76,7 +76,7 @@ class WalkerSpec:
 
 
 WALKERS: dict[str, WalkerSpec] = {
-    # algorithms.md: default walker legs 34/30, short walker legs 17/30 with the same width.
+    # the reference: default walker legs 34/30, short walker legs 17/30 with the same width.
     "default": WalkerSpec(),
     "short": WalkerSpec(leg_h=17 / SCALE),
 }
@@ -85,7 +85,7 @@ WALKERS: dict[str, WalkerSpec] = {
 
 @dataclass(frozen=True)
 class TrackSpec:
-    """The flat Stump Tracks terrain (algorithms.md; lengths in terrain steps unless noted)."""
+    """The flat Stump Tracks terrain (the reference; lengths in terrain steps unless noted)."""
 
     terrain_step: float = 14 / SCALE
     """Width of one terrain step, world units."""

@@ -1,6 +1,6 @@
 """Stump Tracks: Gymnasium's BipedalWalker on a flat track of stumps set by a 2-D task.
 
-Portelas et al. (2019), Section 5 and Appendix; algorithms.md, "Stump Tracks (the parametric
+Portelas et al. (2019), Section 5 and Appendix; the reference, "Stump Tracks (the parametric
 BipedalWalker)". A task is ``(stump_height, stump_spacing)`` = (mu_h in [0, 3] terrain steps,
 delta_s in [0, 6] world units). Everything else is Gymnasium's ``BipedalWalker`` (v3):
 

@@ -1,6 +1,6 @@
 """Stump Tracks terrain: a flat ground with a row of stumps drawn from the task.
 
-algorithms.md, "Stump Tracks": a flat start pad of 20 terrain steps, then stumps one terrain
+the reference, "Stump Tracks": a flat start pad of 20 terrain steps, then stumps one terrain
 step wide and ``max(0.05, N(mu_h, 0.1))`` terrain steps high, separated by flat stretches of
 ``delta_s`` world units (at least 0.01). The ground has no roughness and the stock
 ``hardcore`` obstacles (pits, stairs, random stumps) never appear.

@@ -1,4 +1,4 @@
-"""Stump Tracks env (algorithms.md, "Stump Tracks"): API, task, terrain, bodies, copies."""
+"""Stump Tracks env (the reference, "Stump Tracks"): API, task, terrain, bodies, copies."""
 
 from __future__ import annotations
 

@@ -1,4 +1,4 @@
-"""Stump Tracks test sets and deterministic evaluation (algorithms.md, "Stump Tracks")."""
+"""Stump Tracks test sets and deterministic evaluation (the reference, "Stump Tracks")."""
 
 from __future__ import annotations
 

@@ -1,4 +1,4 @@
-"""The toy grid student (algorithms.md, "The cheap toy student")."""
+"""The toy grid student (the reference, "The cheap toy student")."""
 
 import numpy as np
 import pytest
