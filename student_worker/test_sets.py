@@ -10,6 +10,9 @@ exceeds 230; performance is the % of a fixed test set mastered, one episode per 
   rather than a grid including the edges: every test task is then the centre of one cell of
   the 10 x 10 partition the toy student also uses, and the degenerate corner (height 0,
   spacing 0: a wall of stumps) is not counted as a test.
+* ``low-stumps-25``: the 25 centres of a 5 x 5 grid over stump heights 0 to 1 only (0.1,
+  0.3, ..., 0.9; spacing 0.6, 1.8, ..., 5.4): the easy corner of the box, for the demo
+  (``quickstart``), whose short runs cannot reach the higher stumps. Not a paper test set.
 
 The sets ship as ``student_worker/data/test_sets.json``, written by
 ``python -m student_worker.test_sets``; a test checks the file equals the generator output.
@@ -49,6 +52,10 @@ MASTERY_THRESHOLD = 230.0
 UNIFORM_50_SEED = 2019
 """Seed of the uniform test set (the year of the paper); changing it changes the benchmark."""
 
+LOW_STUMPS_HIGH = 1.0
+"""Highest stump of ``low-stumps-25``: the stumps a default walker that walks on flat
+ground learns to cross within a demo's budget (higher ones take millions of steps)."""
+
 _DATA_PACKAGE = "student_worker.data"
 _DATA_FILE = "test_sets.json"
 
@@ -63,16 +70,26 @@ def _uniform_50() -> np.ndarray:
     return TASK_LOW + (TASK_HIGH - TASK_LOW) * rng.random((50, 2))
 
 
-def _grid_100() -> np.ndarray:
-    # Cell centres of a 10 x 10 partition, stump height varying slowest.
-    # (width * (i + 1/2)) / 10 rather than width * ((i + 1/2) / 10): 0.15, not 0.15000000000000002.
-    half_cells = np.arange(10) + 0.5
+def _cell_centres(cells: int, height_high: float) -> np.ndarray:
+    """Centres of a ``cells x cells`` partition of stump height [0, height_high] x the
+    whole spacing range, stump height varying slowest."""
+    # (width * (i + 1/2)) / cells rather than width * ((i + 1/2) / cells): 0.15, not
+    # 0.15000000000000002.
+    half_cells = np.arange(cells) + 0.5
     heights, spacings = np.meshgrid(
-        TASK_LOW[0] + (TASK_HIGH[0] - TASK_LOW[0]) * half_cells / 10,
-        TASK_LOW[1] + (TASK_HIGH[1] - TASK_LOW[1]) * half_cells / 10,
+        TASK_LOW[0] + (height_high - TASK_LOW[0]) * half_cells / cells,
+        TASK_LOW[1] + (TASK_HIGH[1] - TASK_LOW[1]) * half_cells / cells,
         indexing="ij",
     )
     return np.column_stack([heights.ravel(), spacings.ravel()])
+
+
+def _grid_100() -> np.ndarray:
+    return _cell_centres(10, float(TASK_HIGH[0]))
+
+
+def _low_stumps_25() -> np.ndarray:
+    return _cell_centres(5, LOW_STUMPS_HIGH)
 
 
 def generate_test_sets() -> dict[str, np.ndarray]:
@@ -80,7 +97,11 @@ def generate_test_sets() -> dict[str, np.ndarray]:
 
     Columns are ``(stump_height, stump_spacing)``.
     """
-    return {"uniform-50": _uniform_50(), "grid-100": _grid_100()}
+    return {
+        "uniform-50": _uniform_50(),
+        "grid-100": _grid_100(),
+        "low-stumps-25": _low_stumps_25(),
+    }
 
 
 def write_test_sets(path: str | Path) -> Path:

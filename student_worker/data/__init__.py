@@ -11,4 +11,4 @@ __all__ = ["DEFAULT_TEST_SET", "TEST_SET_NAMES"]
 # test set (``orchestration.spec``, ``student_worker.learners``) must stay cheap to import.
 DEFAULT_TEST_SET = "uniform-50"
 """The test set a walker is scored on unless the experiment names another."""
-TEST_SET_NAMES = ("uniform-50", "grid-100")
+TEST_SET_NAMES = ("uniform-50", "grid-100", "low-stumps-25")

@@ -40,7 +40,7 @@ import numpy as np
 import torch
 from torch import Tensor
 
-from student_worker.sac.config import SACConfig
+from student_worker.sac.config import SACConfig, resolve_precision
 from student_worker.sac.networks import QEnsemble, SquashedGaussianActor
 from student_worker.sac.replay_buffer import Batch, ReplayBuffer
 
@@ -79,7 +79,9 @@ class SACAgent:
         config: SACConfig | None = None,
         seed: int = 0,
     ) -> None:
-        self.config = config = config if config is not None else SACConfig()
+        # "auto" becomes the device's native precision here, once: the checkpoints then
+        # record what was used, and a resumed run keeps it on any machine.
+        self.config = config = resolve_precision(config if config is not None else SACConfig())
         if config.num_threads is not None:
             torch.set_num_threads(config.num_threads)
         self.obs_dim, self.act_dim, self.seed = obs_dim, act_dim, seed

@@ -16,9 +16,9 @@ import dataclasses
 from dataclasses import dataclass
 from typing import Any, Literal
 
-__all__ = ["Precision", "SACConfig", "UpdateSchedule"]
+__all__ = ["Precision", "SACConfig", "UpdateSchedule", "resolve_precision"]
 
-Precision = Literal["fp32", "bf16"]
+Precision = Literal["auto", "fp32", "bf16"]
 UpdateSchedule = Literal["episode_end", "interleaved"]
 
 
@@ -99,7 +99,13 @@ class SACConfig:
     GPUs) while the master weights, the optimiser state, the Q output layer's sum and
     bias, the losses, the targets and the log-probabilities stay fp32 (see
     :mod:`student_worker.sac.networks`). Acting always runs in fp32. ``benchmarks/sac_speed.py``
-    measures the speed, ``benchmarks/walker_learning.py`` compares the learning curves.
+    measures the speed, ``benchmarks/sac_learning_parity.py`` compares the learning curves.
+
+    ``"auto"`` picks bf16 where ``device`` multiplies bf16 matrices natively (AMX or
+    AVX512-BF16 CPUs, bf16-capable GPUs: :func:`student_worker.hardware.bf16_is_native`)
+    and fp32 elsewhere, where bf16 is emulated and 2-3x slower. An agent resolves it
+    when it is built (:func:`resolve_precision`), so its checkpoints record the precision
+    it really used and a resumed run keeps it, whatever machine it resumes on.
     """
 
     device: str = "cpu"
@@ -139,8 +145,8 @@ class SACConfig:
                 "gradient_steps > 1 needs update_schedule='interleaved' "
                 f"(got {self.update_schedule!r}, whose ratio is 1 / train_freq)"
             )
-        if self.precision not in ("fp32", "bf16"):
-            raise ValueError(f"precision must be 'fp32' or 'bf16', got {self.precision!r}")
+        if self.precision not in ("auto", "fp32", "bf16"):
+            raise ValueError(f"precision must be 'auto', 'fp32' or 'bf16', got {self.precision!r}")
         lo, hi = self.log_std_bounds
         if not lo < hi:
             raise ValueError(f"log_std_bounds must be increasing, got {self.log_std_bounds}")
@@ -163,3 +169,15 @@ class SACConfig:
             if name in kwargs:
                 kwargs[name] = tuple(kwargs[name])
         return cls(**kwargs)
+
+
+def resolve_precision(config: SACConfig) -> SACConfig:
+    """``config`` with ``precision="auto"`` replaced by what its device runs natively:
+    ``"bf16"`` where :func:`~student_worker.hardware.bf16_is_native`, else ``"fp32"``.
+    A config that names a precision is returned as it is."""
+    if config.precision != "auto":
+        return config
+    from student_worker.hardware import bf16_is_native
+
+    native = bf16_is_native(config.device)
+    return dataclasses.replace(config, precision="bf16" if native else "fp32")

@@ -39,3 +39,19 @@ def test_bf16_without_native_units_warns_that_it_is_slower(monkeypatch):
         warnings.simplefilter("error")
         tiny_agent(precision="bf16")
         tiny_agent(precision="fp32")
+
+
+@pytest.mark.parametrize(("flags", "chosen"), [({"avx2"}, "fp32"), ({"avx512_bf16"}, "bf16")])
+def test_auto_precision_is_bf16_only_where_native_and_resumes_as_chosen(
+    monkeypatch, tmp_path, flags, chosen
+):
+    from student_worker.sac.checkpoint import load_agent, save_agent
+
+    monkeypatch.setattr(hardware, "cpu_flags", lambda: frozenset(flags))
+    agent = tiny_agent(precision="auto")
+    assert agent.config.precision == chosen
+    save_agent(agent, tmp_path / "ckpt")
+    # Resumed on a machine of the other kind, the run keeps the precision it started with.
+    other = {"avx2"} if chosen == "bf16" else {"amx_bf16"}
+    monkeypatch.setattr(hardware, "cpu_flags", lambda: frozenset(other))
+    assert load_agent(tmp_path / "ckpt").config.precision == chosen

@@ -58,6 +58,14 @@ def test_grid_100_is_the_10_by_10_cell_centres() -> None:
     assert len(np.unique(tasks, axis=0)) == 100
 
 
+def test_low_stumps_25_is_the_5_by_5_cell_centres_below_height_1() -> None:
+    tasks = load_test_set("low-stumps-25")
+    assert tasks.shape == (25, 2)
+    np.testing.assert_allclose(np.unique(tasks[:, 0]), 0.1 + 0.2 * np.arange(5))
+    np.testing.assert_allclose(np.unique(tasks[:, 1]), 0.6 + 1.2 * np.arange(5))
+    assert len(np.unique(tasks, axis=0)) == 25
+
+
 def test_load_returns_a_fresh_array_and_rejects_unknown_names() -> None:
     tasks = load_test_set()
     tasks[:] = -1.0
