@@ -35,6 +35,7 @@ model and its bf16 features, wall time per run) and ``OUT/<stage>.png`` (curves 
 side). Runs go to ``--jobs`` processes of one thread each.
 
     python benchmarks/sac_learning_parity.py [--stages pendulum,walker,stumps] [--jobs 1]
+        [--runs 'walker.*.s1,stumps.*']
         [--out benchmarks/parity] [--state runs/sac_parity_state] [--device cpu]
         [--report] [--smoke]
 
@@ -44,6 +45,8 @@ Needs the ``bench`` extra (``pip install -e '.[bench]'``) for the SB3 reference.
 from __future__ import annotations
 
 import argparse
+import fcntl
+import fnmatch
 import json
 import math
 import multiprocessing as mp
@@ -239,11 +242,23 @@ def run(spec: RunSpec) -> dict[str, Any]:
     progress = _load_progress(result_path, spec)
     if progress["done"]:
         return progress
-    progress["hardware"] = describe(spec.device)
-    progress["torch_threads"] = 1
-    ckpt = Path(spec.state) / spec.key
-    train = _train_sb3 if spec.variant == REFERENCE else _train_ours
-    train(spec, progress, ckpt, result_path)
+    Path(spec.state).mkdir(parents=True, exist_ok=True)
+    with open(Path(spec.state) / f"{spec.key}.lock", "w") as lock:
+        # Several benchmark processes may share one --state: each run trains in one of
+        # them at a time, the others move on to the next run of their plan.
+        try:
+            fcntl.flock(lock, fcntl.LOCK_EX | fcntl.LOCK_NB)
+        except BlockingIOError:
+            print(f"{spec.key}: running in another process, skipped", flush=True)
+            return progress
+        progress = _load_progress(result_path, spec)  # it may have finished meanwhile
+        if progress["done"]:
+            return progress
+        progress["hardware"] = describe(spec.device)
+        progress["torch_threads"] = 1
+        ckpt = Path(spec.state) / spec.key
+        train = _train_sb3 if spec.variant == REFERENCE else _train_ours
+        train(spec, progress, ckpt, result_path)
     return progress
 
 
@@ -501,6 +516,9 @@ def plan(args: argparse.Namespace) -> tuple[list[Stage], list[RunSpec]]:
         for seed in stage.seeds:
             for v in variants:
                 specs.append(RunSpec(stage, v, seed, str(args.out), str(args.state), args.device))
+    if args.runs:
+        patterns = args.runs.split(",")
+        specs = [s for s in specs if any(fnmatch.fnmatchcase(s.key, p) for p in patterns)]
     return stages, specs
 
 
@@ -508,6 +526,12 @@ def main(argv: list[str] | None = None) -> int:
     parser = argparse.ArgumentParser(description=(__doc__ or "").split("\n\n")[0])
     parser.add_argument("--stages", default="pendulum,walker,stumps")
     parser.add_argument("--jobs", type=int, default=1)
+    parser.add_argument(
+        "--runs",
+        default="",
+        help="only the runs matching these comma-separated patterns, "
+        "e.g. 'walker.*.s1,stumps.*' (run keys: <stage>.<variant>.s<seed>)",
+    )
     parser.add_argument("--out", type=Path, default=Path("benchmarks/parity"))
     parser.add_argument("--state", type=Path, default=Path("runs/sac_parity_state"))
     parser.add_argument("--device", default="cpu")

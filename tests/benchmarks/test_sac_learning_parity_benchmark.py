@@ -62,3 +62,34 @@ def test_sb3_reference_runs_and_resumes(tmp_path):
     result = parity.run(spec)
     assert result["done"] and result["evals"][0][0] == 0
     assert result["evals"][-1][0] >= spec.stage.steps
+
+
+def test_a_run_locked_by_another_process_is_skipped_not_trained_twice(tmp_path):
+    import fcntl
+
+    spec = _spec(tmp_path, "shared")
+    (tmp_path / "shared.st").mkdir()
+    with open(tmp_path / "shared.st" / f"{spec.key}.lock", "w") as held:
+        fcntl.flock(held, fcntl.LOCK_EX | fcntl.LOCK_NB)  # what a running benchmark holds
+        skipped = parity.run(spec)
+        assert not skipped["done"] and not skipped["evals"]
+        assert not (tmp_path / "shared.st" / spec.key).exists()  # no checkpoint written
+    assert parity.run(spec)["done"]  # once the lock is free, the run trains
+
+
+def test_runs_patterns_select_the_runs_of_the_plan():
+    args = parity.argparse.Namespace(
+        stages="pendulum,walker",
+        smoke=False,
+        device="cpu",
+        force_bf16=False,
+        no_sb3=False,
+        out="o",
+        state="s",
+        runs="walker.*.s1,pendulum.sb3.s0",
+    )
+    _, specs = parity.plan(args)
+    keys = {s.key for s in specs}
+    assert "pendulum.sb3.s0" in keys and "walker.sb3.s1" in keys and "walker.ours-fp32.s1" in keys
+    assert not any(k.startswith("walker.") and k.endswith(".s0") for k in keys)
+    assert "pendulum.ours-fp32.s0" not in keys
