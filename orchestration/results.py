@@ -31,13 +31,15 @@ def stage_done(folder: RunFolder, stage: Stage) -> bool:
 
 
 def run_scores(folder: RunFolder, half: int) -> dict[str, float]:
-    """Score at K/2 (first evaluation at or after it) and at the run's end."""
+    """Score at K/2 (first evaluation at or after it) and at the run's end; walkers also
+    their mean test return at the run's first evaluation and at its end."""
     rows = folder.read_metrics()
     if not rows:
         return {"half": math.nan, "final": math.nan, "used": 0}
     at_half = next((r["score"] for r in rows if r["used"] >= half), math.nan)
     scores = {"half": float(at_half), "final": float(rows[-1]["score"]), "used": rows[-1]["used"]}
     if "mean_return" in rows[-1]:  # the walker: progress shows in returns before mastery
+        scores["start_return"] = float(rows[0]["mean_return"])
         scores["final_return"] = float(rows[-1]["mean_return"])
     return scores
 

@@ -2,8 +2,8 @@
 
 One row per condition (the paper's order), one column per folder at K (e.g. a
 default-walker and a short-walker experiment), and with a single folder a second column
-at K/2; walker folders add their mean test return at K (progress shows in returns long
-before tasks are mastered). Cells are mean ± population std over the finished seeds,
+at K/2; walker folders add their mean test return at each run's start and at K (progress shows
+in returns long before tasks are mastered). Cells are mean ± population std over the finished seeds,
 marked ``*`` / ``-`` by Welch's t-test against ALP-GMM of the same column
 (:mod:`orchestration.statistics`). ``classroom run`` writes it to ``results.md``,
 ``classroom report`` into ``report.md`` and to stdout (markdown, CSV or LaTeX).
@@ -46,8 +46,9 @@ def _prefix(report: FolderReport, several: bool) -> str:
 
 
 def build_table(reports: list[FolderReport], half_column: bool = True) -> Table:
-    """One column per folder (at K); with one folder, also the K/2 column; then the mean
-    test return at K of each folder whose students report returns (walkers)."""
+    """One column per folder (at K); with one folder, also the K/2 column; then, for each
+    folder whose students report returns (walkers), the mean test return at each run's
+    start (its first evaluation: K/2 for a fine-tuned second run) and at K."""
     if not reports:
         raise ValueError("no experiment folder to report")
     several = len(reports) > 1
@@ -63,9 +64,11 @@ def build_table(reports: list[FolderReport], half_column: bool = True) -> Table:
         getters.append((reports[0], "half"))
     for report in reports:
         if student_kind(report.spec.student).reports_returns:
-            columns.append(
-                f"{_prefix(report, several)}mean test return at K = {report.spec.budget}"
-            )
+            # The start beside the end, so that a reader sees whether the walkers learned.
+            prefix = _prefix(report, several)
+            columns.append(f"{prefix}mean test return at the start")
+            getters.append((report, "start_return"))
+            columns.append(f"{prefix}mean test return at K = {report.spec.budget}")
             getters.append((report, "final_return"))
     cells = []
     for label in rows:

@@ -172,14 +172,46 @@ def test_walker_folders_add_their_mean_test_return(finished, tmp_path):
     spec = dataclasses.replace(report.spec, student="walker-short")
     summary = {
         label: {
-            seed: {**scores, "final_return": 10.0 * int(seed) + 1.0}
+            seed: {
+                **scores,
+                "start_return": -5.0 * int(seed),
+                "final_return": 10.0 * int(seed) + 1.0,
+            }
             for seed, scores in rows.items()
         }
         for label, rows in report.summary.items()
     }
     walker = dataclasses.replace(report, spec=spec, summary=summary)
     table = build_table([walker])
-    assert table.columns[-1] == f"mean test return at K = {spec.budget}"
+    assert table.columns[-2:] == (
+        "mean test return at the start",
+        f"mean test return at K = {spec.budget}",
+    )
     for row in table.cells:
+        assert (row[-2].mean, row[-2].n) == (-2.5, 2)  # seeds 0 and 1: returns 0 and -5
         assert (row[-1].mean, row[-1].n) == (6.0, 2)  # seeds 0 and 1: returns 1 and 11
     assert "mean test return" not in "".join(build_table([report]).columns)
+
+
+def test_run_scores_read_a_walkers_start_and_end_from_its_metrics(tmp_path):
+    import json
+
+    from orchestration.results import run_scores
+    from student_worker.run_folder import RunFolder
+
+    folder = RunFolder(tmp_path / "run")
+    folder.path.mkdir()
+    rows = [
+        {"episodes": 0, "used": 0, "time": 0.0, "score": 8.0, "mean_return": -22.0},
+        {"episodes": 40, "used": 10_000, "time": 1.0, "score": 16.0, "mean_return": 20.0},
+        {"episodes": 90, "used": 20_000, "time": 2.0, "score": 24.0, "mean_return": 42.0},
+    ]
+    folder.metrics.write_text("".join(json.dumps(r) + "\n" for r in rows))
+    scores = run_scores(folder, half=10_000)
+    assert scores == {
+        "half": 16.0,
+        "final": 24.0,
+        "used": 20_000,
+        "start_return": -22.0,
+        "final_return": 42.0,
+    }
