@@ -115,7 +115,17 @@ def test_a_state_from_the_earlier_release_continues_exactly(backend):
     saved after 510 episodes, and the 520 tasks it proposed next (two refits) with their
     returns. Its state has no fit_seed: restored today, the teacher draws a seed per
     refit from its RNG and runs the numpy backend's earlier arithmetic, so it proposes
-    the very same tasks and ends on the very same mixture."""
+    the very same tasks and ends on the very same mixture.
+
+    Bit for bit with the numpy backend, whose arithmetic is its own. scikit-learn's fits
+    go through BLAS, whose kernels differ from one CPU to another (the file was written
+    on an AVX2 machine; an AVX-512 one differs in the last bits), so its tasks are
+    compared to 1e-9: the same tasks, up to the last digits of the fitted mixtures."""
+    same = (
+        np.array_equal
+        if backend == "numpy"
+        else lambda a, b: np.allclose(a, b, rtol=1e-9, atol=1e-12)
+    )
     data = np.load(Path(__file__).parent / "data" / f"legacy_alp_gmm_{backend}.npz")
     state = decode_state(data["state"].tobytes())
     assert "fit_seed" not in state["teacher"]
@@ -126,11 +136,11 @@ def test_a_state_from_the_earlier_release_continues_exactly(backend):
     assert teacher.fit_seed is None
     for task, reward in zip(data["tasks"], data["rewards"], strict=True):
         proposed = teacher.sample_task()
-        assert np.array_equal(proposed, task)
+        assert same(proposed, task), (proposed, task)
         teacher.update(proposed, float(reward))
     assert teacher.fit_count == 4 and len(recorder.jobs) == 2
     assert all(job.legacy for job in recorder.jobs)
-    assert np.array_equal(teacher.mixture.means, data["final_means"])
+    assert same(teacher.mixture.means, data["final_means"])
     # It stays a legacy teacher across its own state round-trips.
     assert "fit_seed" not in teacher.state_dict()["teacher"]
 
