@@ -16,6 +16,14 @@ from teacher_service.teachers.task_space import PAPER_REWARD_RANGE
 
 __all__ = [
     "DEFAULT_REWARD_RANGE",
+    "FINAL",
+    "PRETEST",
+    "Assessment",
+    "AssessmentAck",
+    "AssessmentPlan",
+    "ClassroomChoice",
+    "Neighbour",
+    "PoolMember",
     "ClassroomInfo",
     "ClassroomSpec",
     "CurriculumView",
@@ -69,6 +77,10 @@ class StudentInfo:
     unavailable: str = ""
     """Why the service cannot serve this student (its stored state cannot be read
     back); ``""`` when it can. An unavailable student's counts are 0."""
+    assessments: AssessmentPlan | None = None
+    """Its assessment plan (classroom teaching), without tasks; None: it takes none."""
+    in_pool: bool = False
+    """It is an elder of its classroom's pool."""
 
 
 @dataclass(frozen=True)
@@ -114,3 +126,118 @@ class CurriculumView:
     tasks_issued: int
     version: int
     """Increases on every refit or curriculum advance."""
+    classroom_choice: ClassroomChoice | None = None
+    """classroom-again students: the classroom and the elder chosen at the pre-test."""
+
+
+# -- classroom teaching (Meta-ACL's AGAIN; docs/classroom-teaching.md) ------------------
+
+PRETEST, FINAL = "pretest", "final"
+"""The two kinds of assessment: after pre-training, and at the end of training."""
+
+
+@dataclass(frozen=True, eq=False)
+class AssessmentPlan:
+    """Which assessments a student takes: the pre-test set (a grid of ``pretest_grid``
+    points per dimension) after ``pretrain_episodes``, then a final one."""
+
+    pretest_grid: int
+    pretrain_episodes: int
+    join_pool: bool = False
+    """Join the classroom's pool when the final assessment arrives."""
+    kind: str = ""
+    """A free label of the student's kind (its body, the toy's rotation)."""
+    tasks: np.ndarray | None = None
+    """The pre-test tasks (n, d), when asked for (``GetAssessmentPlan``)."""
+    taken: tuple[Assessment, ...] = ()
+    """The assessments taken so far, when asked for (``GetAssessmentPlan``)."""
+
+    def to_stored(self) -> dict[str, Any]:
+        return {
+            "pretest_grid": self.pretest_grid,
+            "pretrain_episodes": self.pretrain_episodes,
+            "join_pool": self.join_pool,
+            "kind": self.kind,
+        }
+
+    @classmethod
+    def from_stored(cls, data: dict[str, Any]) -> AssessmentPlan:
+        return cls(
+            int(data["pretest_grid"]),
+            int(data["pretrain_episodes"]),
+            bool(data.get("join_pool", False)),
+            str(data.get("kind", "")),
+        )
+
+
+@dataclass(frozen=True, eq=False)
+class Assessment:
+    """Returns on the pre-test set at an episode count."""
+
+    kind: str
+    """:data:`PRETEST` or :data:`FINAL`."""
+    episode: int
+    returns: np.ndarray
+
+    def same_as(self, other: Assessment) -> bool:
+        return (
+            self.kind == other.kind
+            and self.episode == other.episode
+            and np.array_equal(self.returns, other.returns)
+        )
+
+
+@dataclass(frozen=True)
+class Neighbour:
+    elder: str
+    distance: float
+    """Euclidean distance between the normalised pre-test profiles."""
+    score: float
+    """The sum of its normalised final profile, rounded to 2 decimals."""
+
+
+@dataclass(frozen=True)
+class ClassroomChoice:
+    """A classroom-again student's frozen classroom and, after the pre-test, its elder."""
+
+    elders: tuple[str, ...]
+    excluded: dict[str, str]
+    k: int
+    pretrain_episodes: int
+    pretest_due: bool
+    elder: str = ""
+    """The chosen elder; ``""`` before the pre-test."""
+    pretest_episode: int = 0
+    neighbours: tuple[Neighbour, ...] = ()
+    """The k nearest admitted elders, nearest first."""
+
+
+@dataclass(frozen=True)
+class AssessmentAck:
+    """The acknowledgement of an assessment: it is durable once this exists."""
+
+    duplicate: bool
+    choice: ClassroomChoice | None = None
+    restart_student: bool = False
+    joined_pool: bool = False
+
+
+@dataclass(frozen=True, eq=False)
+class PoolMember:
+    """One elder of a classroom's pool, as it was when it joined."""
+
+    student_id: str
+    kind: str
+    position: int
+    episodes: int
+    """Episodes it had run when it joined."""
+    elder: dict[str, Any]
+    """``Elder.to_dict()``: its prior, pre-test (with its episode) and final profiles."""
+
+    @property
+    def pretest_episode(self) -> int:
+        return int(self.elder["pretest_episode"])
+
+    @property
+    def prior_gmms(self) -> int:
+        return len(self.elder["prior"]["gmms"])

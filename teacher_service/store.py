@@ -1,6 +1,6 @@
 """Durability of the teacher service: one SQLite file, an event log and snapshots.
 
-What is stored (schema version 3):
+What is stored (schema version 4):
 
 - ``classrooms``: id and spec (JSON: names, low, high, reward_range).
 - ``students``: a never-reused integer key, ids, the teacher spec and the prior it was
@@ -8,13 +8,17 @@ What is stored (schema version 3):
 - ``events``: per student, an ordered log (``seq`` = 1, 2, ...) of *issue* events (task
   number, task values, and the client's ``request_id`` if it gave one) and *report*
   events (task number, task, return, and the number of the task issued in the same
-  step). ``sample_task`` advances the teacher's RNG, so a restart must re-issue in order:
+  step), and *assessment* events (classroom teaching: the episode count it was taken at
+  in ``task_n``, the returns in ``task``, its kind in ``next_n``). ``sample_task`` advances the teacher's RNG, so a restart must re-issue in order:
   replay calls ``sample_task`` for each issue (and checks it reproduces the logged task)
   and ``update`` for each report.
 - ``snapshots``: the latest ``encode_state`` of each student's teacher (plus its
   outstanding tasks), with the ``seq`` it covers. The registry writes one right after
   every refit or curriculum advance, in the same transaction as the report that caused
   it, so replay never re-runs a refit; and one every ``snapshot_every`` events.
+- ``pool``: each classroom's elders (classroom teaching), in the order they joined, each
+  frozen as it was then (``Elder.to_dict()`` as JSON), written in the same transaction as
+  the assessment event (or the request) that made it join.
 
 Writes are *group-committed* by the store's one writer thread: :meth:`Store.submit`
 queues a write (a list of operations that must commit together) and hands back a
@@ -51,6 +55,8 @@ import numpy as np
 from teacher_service.errors import StoreError
 
 __all__ = [
+    "ASSESS",
+    "ASSESSMENT_KINDS",
     "ISSUE",
     "REPORT",
     "SCHEMA_VERSION",
@@ -61,12 +67,17 @@ __all__ = [
     "StudentRow",
 ]
 
-SCHEMA_VERSION = 3
+SCHEMA_VERSION = 4
 """1: the first layout; 2: adds ``events.request_id`` and the students' ``gmm_backend``;
-3: pins on older students the teacher defaults they ran with before the reference check
+3: pins on older students the teacher defaults they ran with before the reference check;
+4: adds the ``pool`` table and assessment events (a server reading version 3 would
+skip those events, so it must refuse the file)
 (an older file is migrated in place when opened, one version at a time)."""
 ISSUE = 0
 REPORT = 1
+ASSESS = 2
+ASSESSMENT_KINDS = ("pretest", "final")
+"""An assessment event's kind is stored as its index here plus one (``next_n``)."""
 SYNC_MODES = ("normal", "full")
 
 _SCHEMA = """
@@ -98,6 +109,16 @@ CREATE TABLE IF NOT EXISTS snapshots (
     student_key INTEGER PRIMARY KEY,
     seq INTEGER NOT NULL,
     state BLOB NOT NULL
+);
+CREATE TABLE IF NOT EXISTS pool (
+    classroom_id TEXT NOT NULL,
+    position INTEGER NOT NULL,
+    student_id TEXT NOT NULL,
+    kind TEXT NOT NULL,
+    episodes INTEGER NOT NULL,
+    elder TEXT NOT NULL,
+    PRIMARY KEY (classroom_id, position),
+    UNIQUE (classroom_id, student_id)
 );
 """
 
@@ -231,10 +252,13 @@ class Store:
             self._conn.execute(
                 "INSERT INTO meta VALUES ('schema_version', ?)", (str(SCHEMA_VERSION),)
             )
-        elif int(row[0]) in (1, 2):
+        elif int(row[0]) in (1, 2, 3):
             if int(row[0]) == 1:
                 self._migrate_from_1()
-            self._migrate_from_2()
+            if int(row[0]) <= 2:
+                self._migrate_from_2()
+            # 3 -> 4: the pool table was created above; nothing older refers to it.
+            self._conn.execute(f"UPDATE meta SET value = '{SCHEMA_VERSION}' WHERE key = 'schema_version'")
         elif int(row[0]) != SCHEMA_VERSION:
             raise StoreError(
                 f"database {self.path!r} has schema version {row[0]}, "
@@ -437,6 +461,7 @@ class Store:
             (f"DELETE FROM events WHERE student_key IN ({keys})", (classroom_id,)),
             (f"DELETE FROM snapshots WHERE student_key IN ({keys})", (classroom_id,)),
             ("DELETE FROM students WHERE classroom_id = ?", (classroom_id,)),
+            ("DELETE FROM pool WHERE classroom_id = ?", (classroom_id,)),
             ("DELETE FROM classrooms WHERE classroom_id = ?", (classroom_id,)),
         ]
 
@@ -477,6 +502,23 @@ class Store:
     ) -> Op:
         blob = task.astype(np.float64).tobytes()
         return (_INSERT_EVENT, (key, seq, REPORT, task_n, blob, reward, next_n, None))
+
+    @staticmethod
+    def op_assess(key: int, seq: int, kind: str, episode: int, returns: np.ndarray) -> Op:
+        """An assessment event: its episode in ``task_n``, the returns in ``task``, its
+        kind (:data:`ASSESSMENT_KINDS`) in ``next_n``."""
+        blob = returns.astype(np.float64).tobytes()
+        code = ASSESSMENT_KINDS.index(kind) + 1
+        return (_INSERT_EVENT, (key, seq, ASSESS, episode, blob, None, code, None))
+
+    @staticmethod
+    def op_join_pool(
+        classroom_id: str, position: int, student_id: str, kind: str, episodes: int, elder: Any
+    ) -> Op:
+        return (
+            "INSERT INTO pool VALUES (?, ?, ?, ?, ?, ?)",
+            (classroom_id, position, student_id, kind, episodes, json.dumps(elder)),
+        )
 
     @staticmethod
     def op_snapshot(key: int, seq: int, state: bytes) -> Op:
@@ -533,6 +575,31 @@ class Store:
             (key, ISSUE, limit),
         ).fetchall()
         return [(str(row[-1]), _event(row[:-1])) for row in reversed(rows)]
+
+    def assessments(self, key: int, through: int) -> list[EventRow]:
+        """A student's assessment events up to event ``through``, oldest first."""
+        rows = self._read_conn.execute(
+            "SELECT seq, kind, task_n, task, reward, next_n FROM events "
+            "WHERE student_key = ? AND kind = ? AND seq <= ? ORDER BY seq",
+            (key, ASSESS, through),
+        ).fetchall()
+        return [_event(row) for row in rows]
+
+    def pool(self) -> list[tuple[str, int, str, str, int, Any]]:
+        """Every pool row (classroom id, position, student id, kind, episodes, elder),
+        by classroom then position; an elder that is not valid JSON is returned as None."""
+        rows = self._read_conn.execute(
+            "SELECT classroom_id, position, student_id, kind, episodes, elder FROM pool "
+            "ORDER BY classroom_id, position"
+        ).fetchall()
+        result = []
+        for cid, position, sid, kind, episodes, elder in rows:
+            try:
+                value = json.loads(elder)
+            except (TypeError, ValueError):
+                value = None
+            result.append((str(cid), int(position), str(sid), str(kind), int(episodes), value))
+        return result
 
     def integrity_check(self) -> str:
         return str(self._conn.execute("PRAGMA integrity_check").fetchone()[0])
