@@ -18,9 +18,13 @@ from teacher_service import convert
 from teacher_service.api import SERVICE_NAME
 from teacher_service.api import teacher_pb2 as pb
 from teacher_service.models import (
+    Assessment,
+    AssessmentAck,
+    AssessmentPlan,
     ClassroomInfo,
     CurriculumView,
     IssuedTask,
+    PoolMember,
     ReportAck,
     StudentInfo,
 )
@@ -89,6 +93,8 @@ def add_student(
     hyperparameters: dict[str, Any] | None,
     prior_from: str | None,
     prior: dict[str, Any] | None,
+    from_pool: Sequence[str] | None = None,
+    assessments: AssessmentPlan | None = None,
 ) -> Unary[StudentInfo]:
     request = pb.AddStudentRequest(
         classroom_id=classroom_id,
@@ -103,6 +109,10 @@ def add_student(
         request.prior.from_student = prior_from
     elif prior is not None:
         request.prior.uploaded.CopyFrom(convert.prior_to_proto(prior))
+    elif from_pool is not None:
+        request.prior.classroom.kinds.extend(from_pool)
+    if assessments is not None:
+        request.assessments.CopyFrom(convert.plan_to_proto(assessments))
     return Unary("AddStudent", request, convert.student_from_proto)
 
 
@@ -172,4 +182,33 @@ def open_request(classroom_id: str, student_id: str, first_task: bool) -> pb.Run
         open=pb.RunEpisodesRequest.Open(
             classroom_id=classroom_id, student_id=student_id, first_task=first_task
         )
+    )
+
+
+def assessment_plan(classroom_id: str, student_id: str) -> Unary[AssessmentPlan]:
+    request = pb.GetAssessmentPlanRequest(classroom_id=classroom_id, student_id=student_id)
+    return Unary("GetAssessmentPlan", request, convert.plan_from_proto)
+
+
+def report_assessment(
+    classroom_id: str, student_id: str, assessment: Assessment
+) -> Unary[AssessmentAck]:
+    request = pb.ReportAssessmentRequest(
+        classroom_id=classroom_id,
+        student_id=student_id,
+        assessment=convert.assessment_to_proto(assessment),
+    )
+    return Unary("ReportAssessment", request, convert.assessment_ack_from_proto)
+
+
+def add_to_pool(classroom_id: str, student_id: str) -> Unary[PoolMember]:
+    request = pb.AddToPoolRequest(classroom_id=classroom_id, student_id=student_id)
+    return Unary("AddToPool", request, convert.pool_member_from_proto)
+
+
+def pool(classroom_id: str) -> Unary[list[PoolMember]]:
+    return Unary(
+        "GetPool",
+        pb.GetPoolRequest(classroom_id=classroom_id),
+        lambda r: [convert.pool_member_from_proto(m) for m in r.members],
     )

@@ -36,11 +36,15 @@ IDEMPOTENT_METHODS: tuple[tuple[str, str], ...] = (
             "ReportEpisode",
             "GetCurriculumState",
             "ExportPrior",
+            "GetAssessmentPlan",
+            # Keyed by its kind: a repeat with the same values is a duplicate.
+            "ReportAssessment",
+            "GetPool",
         )
     ),
 )
-"""The unary methods the channel retries on UNAVAILABLE. CreateClassroom, DeleteClassroom
-and AddStudent are not: a retry after a lost answer would fail with ALREADY_EXISTS or
+"""The unary methods the channel retries on UNAVAILABLE. CreateClassroom, DeleteClassroom,
+AddStudent and AddToPool are not: a retry after a lost answer would fail with ALREADY_EXISTS or
 NOT_FOUND although the first try worked."""
 
 

@@ -42,9 +42,13 @@ from teacher_service.client_aio import AsyncEpisodeStream, AsyncTeacherClient
 from teacher_service.errors import error_for
 from teacher_service.models import (
     DEFAULT_REWARD_RANGE,
+    Assessment,
+    AssessmentAck,
+    AssessmentPlan,
     ClassroomInfo,
     CurriculumView,
     IssuedTask,
+    PoolMember,
     ReportAck,
     StudentInfo,
 )
@@ -190,16 +194,57 @@ class TeacherClient:
         hyperparameters: dict[str, Any] | None = None,
         prior_from: str | None = None,
         prior: dict[str, Any] | None = None,
+        from_pool: Sequence[str] | None = None,
+        assessments: AssessmentPlan | None = None,
     ) -> StudentInfo:
-        """Add a student; IN/AGAIN need ``prior_from`` (a student id) or ``prior``."""
+        """Add a student; IN/AGAIN need ``prior_from`` (a student id) or ``prior``;
+        classroom-again needs ``from_pool``: the kinds of elders it may learn from (``()``:
+        every elder of the classroom's pool). ``assessments``: the assessments it takes
+        (classroom teaching; a classroom-again student's follows its hyperparameters)."""
         return self._run(
             calls.add_student(
-                classroom_id, student_id, algorithm, seed, hyperparameters, prior_from, prior
+                classroom_id,
+                student_id,
+                algorithm,
+                seed,
+                hyperparameters,
+                prior_from,
+                prior,
+                from_pool,
+                assessments,
             )
         )
 
     def get_student(self, classroom_id: str, student_id: str) -> StudentInfo:
         return self._run(calls.get_student(classroom_id, student_id))
+
+    # -- classroom teaching ------------------------------------------------------------
+
+    def assessment_plan(self, classroom_id: str, student_id: str) -> AssessmentPlan:
+        """The student's assessment plan with its pre-test tasks (``tasks``, shape (n, d))
+        and the assessments it has taken (``taken``)."""
+        return self._run(calls.assessment_plan(classroom_id, student_id))
+
+    def report_assessment(
+        self,
+        classroom_id: str,
+        student_id: str,
+        kind: str,
+        episode: int,
+        returns: Sequence[float] | np.ndarray,
+    ) -> AssessmentAck:
+        """Record an assessment (``kind``: ``"pretest"`` or ``"final"``): the returns on
+        the pre-test tasks at ``episode``; safe to retry (a repeat is a duplicate)."""
+        assessment = Assessment(kind, int(episode), np.asarray(returns, dtype=np.float64))
+        return self._run(calls.report_assessment(classroom_id, student_id, assessment))
+
+    def add_to_pool(self, classroom_id: str, student_id: str) -> PoolMember:
+        """Make the student an elder of its classroom's pool."""
+        return self._run(calls.add_to_pool(classroom_id, student_id))
+
+    def pool(self, classroom_id: str) -> list[PoolMember]:
+        """The classroom's elders, in the order they joined."""
+        return self._run(calls.pool(classroom_id))
 
     # -- tasks and episodes ------------------------------------------------------------
 

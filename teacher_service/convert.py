@@ -14,10 +14,18 @@ import numpy as np
 from teacher_service.api import teacher_pb2 as pb
 from teacher_service.models import (
     DEFAULT_REWARD_RANGE,
+    FINAL,
+    PRETEST,
+    Assessment,
+    AssessmentAck,
+    AssessmentPlan,
+    ClassroomChoice,
     ClassroomInfo,
     ClassroomSpec,
     CurriculumView,
     IssuedTask,
+    Neighbour,
+    PoolMember,
     ReportAck,
     StudentInfo,
     TeacherSpec,
@@ -26,6 +34,12 @@ from teacher_service.teachers import CurriculumState, GaussianView
 from teacher_service.teachers.prior import PRIOR_FORMAT, PRIOR_VERSION
 
 __all__ = [
+    "assessment_ack_from_proto",
+    "assessment_ack_to_proto",
+    "assessment_from_proto",
+    "assessment_to_proto",
+    "choice_from_proto",
+    "choice_to_proto",
     "classroom_from_proto",
     "classroom_spec_from_proto",
     "classroom_to_proto",
@@ -33,6 +47,10 @@ __all__ = [
     "curriculum_to_proto",
     "hyperparameters_from_proto",
     "hyperparameters_to_proto",
+    "plan_from_proto",
+    "plan_to_proto",
+    "pool_member_from_proto",
+    "pool_member_to_proto",
     "prior_from_proto",
     "prior_to_proto",
     "report_ack_from_proto",
@@ -148,6 +166,8 @@ def student_to_proto(info: StudentInfo) -> pb.Student:
         outstanding_tasks=info.outstanding_tasks,
         prior_origin=info.prior_origin,
         unavailable=info.unavailable,
+        assessments=None if info.assessments is None else plan_to_proto(info.assessments),
+        in_pool=info.in_pool,
     )
 
 
@@ -161,6 +181,8 @@ def student_from_proto(message: pb.Student) -> StudentInfo:
         int(message.outstanding_tasks),
         message.prior_origin,
         message.unavailable,
+        plan_from_proto(message.assessments) if message.HasField("assessments") else None,
+        message.in_pool,
     )
 
 
@@ -271,6 +293,8 @@ def curriculum_to_proto(view: CurriculumView) -> pb.CurriculumState:
         tasks_issued=view.tasks_issued,
         version=view.version,
     )
+    if view.classroom_choice is not None:
+        message.classroom_choice.CopyFrom(choice_to_proto(view.classroom_choice))
     if state.in_index is not None:
         message.in_index = state.in_index
     if state.in_length is not None:
@@ -313,4 +337,152 @@ def curriculum_from_proto(message: pb.CurriculumState) -> CurriculumView:
         np.array([e.reward for e in message.recent], dtype=np.float64),
         int(message.tasks_issued),
         int(message.version),
+        choice_from_proto(message.classroom_choice)
+        if message.HasField("classroom_choice")
+        else None,
+    )
+
+
+# -- classroom teaching ----------------------------------------------------------------------
+
+_KINDS = {PRETEST: pb.PRETEST, FINAL: pb.FINAL}
+
+
+def plan_to_proto(plan: AssessmentPlan) -> pb.AssessmentPlan:
+    message = pb.AssessmentPlan(
+        pretest_grid=plan.pretest_grid,
+        pretrain_episodes=plan.pretrain_episodes,
+        join_pool=plan.join_pool,
+        kind=plan.kind,
+        taken=[assessment_to_proto(a) for a in plan.taken],
+    )
+    if plan.tasks is not None:
+        message.tasks.extend(plan.tasks.ravel().tolist())
+        message.task_count = len(plan.tasks)
+    return message
+
+
+def plan_from_proto(message: pb.AssessmentPlan) -> AssessmentPlan:
+    tasks = None
+    if message.task_count:
+        if len(message.tasks) % message.task_count:
+            raise ValueError(
+                f"the plan's {len(message.tasks)} task values are not {message.task_count} rows"
+            )
+        tasks = np.array(message.tasks, dtype=np.float64).reshape(message.task_count, -1)
+    return AssessmentPlan(
+        int(message.pretest_grid),
+        int(message.pretrain_episodes),
+        message.join_pool,
+        message.kind,
+        tasks,
+        tuple(assessment_from_proto(a) for a in message.taken),
+    )
+
+
+def assessment_to_proto(assessment: Assessment) -> pb.Assessment:
+    return pb.Assessment(
+        kind=_KINDS[assessment.kind],
+        episode=assessment.episode,
+        returns=np.asarray(assessment.returns, dtype=np.float64).tolist(),
+    )
+
+
+def assessment_from_proto(message: pb.Assessment) -> Assessment:
+    names = {code: name for name, code in _KINDS.items()}
+    if message.kind not in names:
+        raise ValueError(
+            f"an assessment needs its kind, PRETEST or FINAL (got {message.kind}, "
+            f"{pb.AssessmentKind.Name(message.kind) if message.kind == 0 else 'unknown'})"
+        )
+    return Assessment(
+        names[message.kind], int(message.episode), np.array(message.returns, dtype=np.float64)
+    )
+
+
+def choice_to_proto(choice: ClassroomChoice) -> pb.ClassroomChoice:
+    return pb.ClassroomChoice(
+        elders=list(choice.elders),
+        excluded=dict(choice.excluded),
+        k=choice.k,
+        pretrain_episodes=choice.pretrain_episodes,
+        pretest_due=choice.pretest_due,
+        elder=choice.elder,
+        pretest_episode=choice.pretest_episode,
+        neighbours=[
+            pb.Neighbour(elder=n.elder, distance=n.distance, score=n.score)
+            for n in choice.neighbours
+        ],
+    )
+
+
+def choice_from_proto(message: pb.ClassroomChoice) -> ClassroomChoice:
+    return ClassroomChoice(
+        elders=tuple(message.elders),
+        excluded=dict(message.excluded),
+        k=int(message.k),
+        pretrain_episodes=int(message.pretrain_episodes),
+        pretest_due=message.pretest_due,
+        elder=message.elder,
+        pretest_episode=int(message.pretest_episode),
+        neighbours=tuple(Neighbour(n.elder, n.distance, n.score) for n in message.neighbours),
+    )
+
+
+def assessment_ack_to_proto(ack: AssessmentAck) -> pb.ReportAssessmentResponse:
+    message = pb.ReportAssessmentResponse(
+        duplicate=ack.duplicate,
+        restart_student=ack.restart_student,
+        joined_pool=ack.joined_pool,
+        pool_refusal=ack.pool_refusal,
+    )
+    if ack.choice is not None:
+        message.choice.CopyFrom(choice_to_proto(ack.choice))
+    return message
+
+
+def assessment_ack_from_proto(message: pb.ReportAssessmentResponse) -> AssessmentAck:
+    choice = choice_from_proto(message.choice) if message.HasField("choice") else None
+    return AssessmentAck(
+        message.duplicate,
+        choice,
+        message.restart_student,
+        message.joined_pool,
+        message.pool_refusal,
+    )
+
+
+def pool_member_to_proto(member: PoolMember) -> pb.PoolMember:
+    return pb.PoolMember(
+        student_id=member.student_id,
+        kind=member.kind,
+        pretest_episode=member.pretest_episode,
+        pretest_score=member.pretest_score,
+        final_score=member.final_score,
+        episodes=member.episodes,
+        prior_gmms=member.prior_gmms,
+        position=member.position,
+        pretest=list(member.elder["pretest"]),
+        final=list(member.elder["final"]),
+    )
+
+
+def pool_member_from_proto(message: pb.PoolMember) -> PoolMember:
+    """A pool member as a client sees it: ``elder`` holds the profiles, the pre-test
+    episode and the number of prior GMMs (not the GMMs themselves)."""
+    elder = {
+        "name": message.student_id,
+        "pretest": list(message.pretest),
+        "final": list(message.final),
+        "pretest_episode": int(message.pretest_episode),
+        "prior": {"gmms": [None] * message.prior_gmms},
+    }
+    return PoolMember(
+        message.student_id,
+        message.kind,
+        int(message.position),
+        int(message.episodes),
+        elder,
+        message.pretest_score,
+        message.final_score,
     )

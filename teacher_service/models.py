@@ -22,12 +22,12 @@ __all__ = [
     "AssessmentAck",
     "AssessmentPlan",
     "ClassroomChoice",
-    "Neighbour",
-    "PoolMember",
     "ClassroomInfo",
     "ClassroomSpec",
     "CurriculumView",
     "IssuedTask",
+    "Neighbour",
+    "PoolMember",
     "ReportAck",
     "StudentInfo",
     "TeacherSpec",
@@ -220,6 +220,8 @@ class AssessmentAck:
     choice: ClassroomChoice | None = None
     restart_student: bool = False
     joined_pool: bool = False
+    pool_refusal: str = ""
+    """Why a final assessment of a ``join_pool`` student did not make it join."""
 
 
 @dataclass(frozen=True, eq=False)
@@ -233,6 +235,10 @@ class PoolMember:
     """Episodes it had run when it joined."""
     elder: dict[str, Any]
     """``Elder.to_dict()``: its prior, pre-test (with its episode) and final profiles."""
+    pretest_score: float
+    """Sum of its normalised pre-test profile (returns mapped to [0, 1], clipped)."""
+    final_score: float
+    """Sum of its normalised final profile."""
 
     @property
     def pretest_episode(self) -> int:

@@ -128,12 +128,18 @@ class TeacherServicer:
             prior_from = request.prior.from_student
         elif source == "uploaded":
             prior = convert.prior_from_proto(request.prior.uploaded)
+        from_pool = tuple(request.prior.classroom.kinds) if source == "classroom" else None
+        plan = None
+        if request.HasField("assessments"):
+            plan = convert.plan_from_proto(request.assessments)
         info = await self.registry.add_student(
             request.classroom_id,
             request.student_id,
             convert.teacher_spec_from_proto(request.teacher),
             prior=prior,
             prior_from=prior_from,
+            from_pool=from_pool,
+            assessments=plan,
         )
         return convert.student_to_proto(info)
 
@@ -177,6 +183,36 @@ class TeacherServicer:
                 watch.cancel()
         finally:
             slot.release()
+
+    # -- classroom teaching ------------------------------------------------------------
+
+    async def GetAssessmentPlan(
+        self, request: pb.GetAssessmentPlanRequest, context: Any
+    ) -> pb.AssessmentPlan:
+        plan = await self.registry.assessment_plan(request.classroom_id, request.student_id)
+        return convert.plan_to_proto(plan)
+
+    async def ReportAssessment(
+        self, request: pb.ReportAssessmentRequest, context: Any
+    ) -> pb.ReportAssessmentResponse:
+        if not request.HasField("assessment"):
+            raise ValueError("ReportAssessment needs an assessment (kind, episode, returns)")
+        assessment = convert.assessment_from_proto(request.assessment)
+        ack = await self.registry.report_assessment(
+            request.classroom_id, request.student_id, assessment
+        )
+        return convert.assessment_ack_to_proto(ack)
+
+    async def AddToPool(self, request: pb.AddToPoolRequest, context: Any) -> pb.PoolMember:
+        member = await self.registry.add_to_pool(request.classroom_id, request.student_id)
+        return convert.pool_member_to_proto(member)
+
+    async def GetPool(self, request: pb.GetPoolRequest, context: Any) -> pb.Pool:
+        members = self.registry.pool(request.classroom_id)
+        return pb.Pool(
+            classroom_id=request.classroom_id,
+            members=[convert.pool_member_to_proto(m) for m in members],
+        )
 
     # -- tasks and episodes ------------------------------------------------------------
 

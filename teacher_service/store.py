@@ -9,9 +9,10 @@ What is stored (schema version 4):
   number, task values, and the client's ``request_id`` if it gave one) and *report*
   events (task number, task, return, and the number of the task issued in the same
   step), and *assessment* events (classroom teaching: the episode count it was taken at
-  in ``task_n``, the returns in ``task``, its kind in ``next_n``). ``sample_task`` advances the teacher's RNG, so a restart must re-issue in order:
-  replay calls ``sample_task`` for each issue (and checks it reproduces the logged task)
-  and ``update`` for each report.
+  in ``task_n``, the returns in ``task``, its kind in ``next_n``). ``sample_task``
+  advances the teacher's RNG, so a restart must re-issue in order: replay calls
+  ``sample_task`` for each issue (and checks it reproduces the logged task), ``update``
+  for each report, and records each assessment (a pre-test may switch the teacher).
 - ``snapshots``: the latest ``encode_state`` of each student's teacher (plus its
   outstanding tasks), with the ``seq`` it covers. The registry writes one right after
   every refit or curriculum advance, in the same transaction as the report that caused
@@ -258,7 +259,9 @@ class Store:
             if int(row[0]) <= 2:
                 self._migrate_from_2()
             # 3 -> 4: the pool table was created above; nothing older refers to it.
-            self._conn.execute(f"UPDATE meta SET value = '{SCHEMA_VERSION}' WHERE key = 'schema_version'")
+            self._conn.execute(
+                f"UPDATE meta SET value = '{SCHEMA_VERSION}' WHERE key = 'schema_version'"
+            )
         elif int(row[0]) != SCHEMA_VERSION:
             raise StoreError(
                 f"database {self.path!r} has schema version {row[0]}, "

@@ -21,6 +21,7 @@ from collections import abc as _abc
 from google.protobuf import descriptor as _descriptor
 from google.protobuf import message as _message
 from google.protobuf.internal import containers as _containers
+from google.protobuf.internal import enum_type_wrapper as _enum_type_wrapper
 import builtins as _builtins
 import sys
 import typing as _typing
@@ -31,6 +32,25 @@ else:
     from typing_extensions import TypeAlias as _TypeAlias, Never as _Never
 
 DESCRIPTOR: _descriptor.FileDescriptor
+
+class _AssessmentKind:
+    ValueType = _typing.NewType("ValueType", _builtins.int)
+    V: _TypeAlias = ValueType  # noqa: Y015
+
+class _AssessmentKindEnumTypeWrapper(_enum_type_wrapper._EnumTypeWrapper[_AssessmentKind.ValueType], _builtins.type):
+    DESCRIPTOR: _descriptor.EnumDescriptor
+    ASSESSMENT_KIND_UNSPECIFIED: _AssessmentKind.ValueType  # 0
+    """refused (INVALID_ARGUMENT)"""
+    PRETEST: _AssessmentKind.ValueType  # 1
+    FINAL: _AssessmentKind.ValueType  # 2
+
+class AssessmentKind(_AssessmentKind, metaclass=_AssessmentKindEnumTypeWrapper): ...
+
+ASSESSMENT_KIND_UNSPECIFIED: AssessmentKind.ValueType  # 0
+"""refused (INVALID_ARGUMENT)"""
+PRETEST: AssessmentKind.ValueType  # 1
+FINAL: AssessmentKind.ValueType  # 2
+Global___AssessmentKind: _TypeAlias = AssessmentKind  # noqa: Y015
 
 @_typing.final
 class TaskSpace(_message.Message):
@@ -185,7 +205,9 @@ class TeacherSpec(_message.Message):
     SEED_FIELD_NUMBER: _builtins.int
     HYPERPARAMETERS_FIELD_NUMBER: _builtins.int
     algorithm: _builtins.str
-    """One of: random, oracle, alp-gmm, in-p, in-t, in-r, again-p, again-t, again-r."""
+    """One of: random, oracle, alp-gmm, in-p, in-t, in-r, again-p, again-t, again-r,
+    classroom-again (classroom teaching: needs PriorSource.classroom).
+    """
     seed: _builtins.int
     """The teacher's seed; the whole sequence of tasks is a function of it and the reports."""
     @_builtins.property
@@ -297,27 +319,484 @@ class PriorSource(_message.Message):
 
     FROM_STUDENT_FIELD_NUMBER: _builtins.int
     UPLOADED_FIELD_NUMBER: _builtins.int
+    CLASSROOM_FIELD_NUMBER: _builtins.int
     from_student: _builtins.str
     """Another student of the same classroom: its exported prior at AddStudent time."""
     @_builtins.property
     def uploaded(self) -> Global___Prior:
         """A prior uploaded by the caller (e.g. from ExportPrior on another server)."""
 
+    @_builtins.property
+    def classroom(self) -> Global___FromClassroom:
+        """The classroom's pool of elders (classroom teaching, teacher "classroom-again" only):
+        the pool as it is at AddStudent time is frozen for this student's life; the
+        service picks the elder itself when the student's pre-test assessment arrives.
+        """
+
     def __init__(
         self,
         *,
         from_student: _builtins.str = ...,
         uploaded: Global___Prior | None = ...,
+        classroom: Global___FromClassroom | None = ...,
     ) -> None: ...
-    _HasFieldArgType: _TypeAlias = _typing.Literal["from_student", b"from_student", "source", b"source", "uploaded", b"uploaded"]  # noqa: Y015
+    _HasFieldArgType: _TypeAlias = _typing.Literal["classroom", b"classroom", "from_student", b"from_student", "source", b"source", "uploaded", b"uploaded"]  # noqa: Y015
     def HasField(self, field_name: _HasFieldArgType) -> _builtins.bool: ...
-    _ClearFieldArgType: _TypeAlias = _typing.Literal["from_student", b"from_student", "source", b"source", "uploaded", b"uploaded"]  # noqa: Y015
+    _ClearFieldArgType: _TypeAlias = _typing.Literal["classroom", b"classroom", "from_student", b"from_student", "source", b"source", "uploaded", b"uploaded"]  # noqa: Y015
     def ClearField(self, field_name: _ClearFieldArgType) -> None: ...
-    _WhichOneofReturnType_source: _TypeAlias = _typing.Literal["from_student", "uploaded"]  # noqa: Y015
+    _WhichOneofReturnType_source: _TypeAlias = _typing.Literal["from_student", "uploaded", "classroom"]  # noqa: Y015
     _WhichOneofArgType_source: _TypeAlias = _typing.Literal["source", b"source"]  # noqa: Y015
     def WhichOneof(self, oneof_group: _WhichOneofArgType_source) -> _WhichOneofReturnType_source | None: ...
 
 Global___PriorSource: _TypeAlias = PriorSource  # noqa: Y015
+
+@_typing.final
+class FromClassroom(_message.Message):
+    """The classroom's pool as a prior source (Meta-ACL's AGAIN, docs/classroom-teaching.md)."""
+
+    DESCRIPTOR: _descriptor.Descriptor
+
+    KINDS_FIELD_NUMBER: _builtins.int
+    @_builtins.property
+    def kinds(self) -> _containers.RepeatedScalarFieldContainer[_builtins.str]:
+        """Only the elders of these kinds (AssessmentPlan.kind); empty: every elder. The
+        experiment's "mismatched classroom" control lists the kinds other than the student's.
+        """
+
+    def __init__(
+        self,
+        *,
+        kinds: _abc.Iterable[_builtins.str] | None = ...,
+    ) -> None: ...
+    _HasFieldArgType: _TypeAlias = _Never  # noqa: Y015
+    def HasField(self, field_name: _HasFieldArgType) -> _builtins.bool: ...
+    _ClearFieldArgType: _TypeAlias = _typing.Literal["kinds", b"kinds"]  # noqa: Y015
+    def ClearField(self, field_name: _ClearFieldArgType) -> None: ...
+    def WhichOneof(self, oneof_group: _Never) -> None: ...
+
+Global___FromClassroom: _TypeAlias = FromClassroom  # noqa: Y015
+
+@_typing.final
+class AssessmentPlan(_message.Message):
+    """---------------------------------------------------------------------------------------
+    Classroom teaching: assessments and the classroom's pool of elders
+    ---------------------------------------------------------------------------------------
+
+    A student that takes assessments has a pre-test set: a grid of pretest_grid points per
+    task dimension over the classroom's box, corners included, the first dimension varying
+    fastest (pretest_grid ** d tasks). An assessment is the student's raw returns on those
+    tasks, in that order, at an episode count. Two kinds: the PRETEST, once pre-training
+    (pretrain_episodes episodes) is over, and the FINAL one, at the end of its training.
+    A student whose plan says join_pool joins the classroom's pool when its FINAL
+    assessment arrives (it needs its pre-test and a fitted ALP-GMM curriculum); AddToPool
+    adds one later. An elder of the pool is frozen: its ALP-GMM prior, its pre-test and its
+    final profile as they were when it joined.
+
+    Which assessments a student takes; set at AddStudent, immutable afterwards.
+    """
+
+    DESCRIPTOR: _descriptor.Descriptor
+
+    PRETEST_GRID_FIELD_NUMBER: _builtins.int
+    PRETRAIN_EPISODES_FIELD_NUMBER: _builtins.int
+    JOIN_POOL_FIELD_NUMBER: _builtins.int
+    KIND_FIELD_NUMBER: _builtins.int
+    TASKS_FIELD_NUMBER: _builtins.int
+    TASK_COUNT_FIELD_NUMBER: _builtins.int
+    TAKEN_FIELD_NUMBER: _builtins.int
+    pretest_grid: _builtins.int
+    """Grid points per task dimension of the pre-test set (>= 1)."""
+    pretrain_episodes: _builtins.int
+    """Episodes of pre-training: the PRETEST is accepted once the student has run this many
+    (and its profile is compared with the elders' pre-tests taken at this same count).
+    """
+    join_pool: _builtins.bool
+    """Join the classroom's pool automatically when the FINAL assessment arrives."""
+    kind: _builtins.str
+    """A free label of the student's kind (e.g. its body, or the toy's rotation), shown with
+    the pool and used by FromClassroom.kinds; 0 to 64 characters from [A-Za-z0-9._-].
+    """
+    task_count: _builtins.int
+    @_builtins.property
+    def tasks(self) -> _containers.RepeatedScalarFieldContainer[_builtins.float]:
+        """GetAssessmentPlan only: the pre-test tasks, row-major (task_count x d values)."""
+
+    @_builtins.property
+    def taken(self) -> _containers.RepeatedCompositeFieldContainer[Global___Assessment]:
+        """GetAssessmentPlan only: the assessments taken so far, oldest first."""
+
+    def __init__(
+        self,
+        *,
+        pretest_grid: _builtins.int = ...,
+        pretrain_episodes: _builtins.int = ...,
+        join_pool: _builtins.bool = ...,
+        kind: _builtins.str = ...,
+        tasks: _abc.Iterable[_builtins.float] | None = ...,
+        task_count: _builtins.int = ...,
+        taken: _abc.Iterable[Global___Assessment] | None = ...,
+    ) -> None: ...
+    _HasFieldArgType: _TypeAlias = _Never  # noqa: Y015
+    def HasField(self, field_name: _HasFieldArgType) -> _builtins.bool: ...
+    _ClearFieldArgType: _TypeAlias = _typing.Literal["join_pool", b"join_pool", "kind", b"kind", "pretest_grid", b"pretest_grid", "pretrain_episodes", b"pretrain_episodes", "taken", b"taken", "task_count", b"task_count", "tasks", b"tasks"]  # noqa: Y015
+    def ClearField(self, field_name: _ClearFieldArgType) -> None: ...
+    def WhichOneof(self, oneof_group: _Never) -> None: ...
+
+Global___AssessmentPlan: _TypeAlias = AssessmentPlan  # noqa: Y015
+
+@_typing.final
+class Assessment(_message.Message):
+    """One assessment: returns on the pre-test set at an episode count."""
+
+    DESCRIPTOR: _descriptor.Descriptor
+
+    KIND_FIELD_NUMBER: _builtins.int
+    EPISODE_FIELD_NUMBER: _builtins.int
+    RETURNS_FIELD_NUMBER: _builtins.int
+    kind: Global___AssessmentKind.ValueType
+    episode: _builtins.int
+    """The student's applied episodes when it was taken (at most its current count)."""
+    @_builtins.property
+    def returns(self) -> _containers.RepeatedScalarFieldContainer[_builtins.float]:
+        """One finite raw return per pre-test task, in the order of AssessmentPlan.tasks."""
+
+    def __init__(
+        self,
+        *,
+        kind: Global___AssessmentKind.ValueType = ...,
+        episode: _builtins.int = ...,
+        returns: _abc.Iterable[_builtins.float] | None = ...,
+    ) -> None: ...
+    _HasFieldArgType: _TypeAlias = _Never  # noqa: Y015
+    def HasField(self, field_name: _HasFieldArgType) -> _builtins.bool: ...
+    _ClearFieldArgType: _TypeAlias = _typing.Literal["episode", b"episode", "kind", b"kind", "returns", b"returns"]  # noqa: Y015
+    def ClearField(self, field_name: _ClearFieldArgType) -> None: ...
+    def WhichOneof(self, oneof_group: _Never) -> None: ...
+
+Global___Assessment: _TypeAlias = Assessment  # noqa: Y015
+
+@_typing.final
+class GetAssessmentPlanRequest(_message.Message):
+    DESCRIPTOR: _descriptor.Descriptor
+
+    CLASSROOM_ID_FIELD_NUMBER: _builtins.int
+    STUDENT_ID_FIELD_NUMBER: _builtins.int
+    classroom_id: _builtins.str
+    student_id: _builtins.str
+    def __init__(
+        self,
+        *,
+        classroom_id: _builtins.str = ...,
+        student_id: _builtins.str = ...,
+    ) -> None: ...
+    _HasFieldArgType: _TypeAlias = _Never  # noqa: Y015
+    def HasField(self, field_name: _HasFieldArgType) -> _builtins.bool: ...
+    _ClearFieldArgType: _TypeAlias = _typing.Literal["classroom_id", b"classroom_id", "student_id", b"student_id"]  # noqa: Y015
+    def ClearField(self, field_name: _ClearFieldArgType) -> None: ...
+    def WhichOneof(self, oneof_group: _Never) -> None: ...
+
+Global___GetAssessmentPlanRequest: _TypeAlias = GetAssessmentPlanRequest  # noqa: Y015
+
+@_typing.final
+class ReportAssessmentRequest(_message.Message):
+    DESCRIPTOR: _descriptor.Descriptor
+
+    CLASSROOM_ID_FIELD_NUMBER: _builtins.int
+    STUDENT_ID_FIELD_NUMBER: _builtins.int
+    ASSESSMENT_FIELD_NUMBER: _builtins.int
+    classroom_id: _builtins.str
+    student_id: _builtins.str
+    @_builtins.property
+    def assessment(self) -> Global___Assessment: ...
+    def __init__(
+        self,
+        *,
+        classroom_id: _builtins.str = ...,
+        student_id: _builtins.str = ...,
+        assessment: Global___Assessment | None = ...,
+    ) -> None: ...
+    _HasFieldArgType: _TypeAlias = _typing.Literal["assessment", b"assessment"]  # noqa: Y015
+    def HasField(self, field_name: _HasFieldArgType) -> _builtins.bool: ...
+    _ClearFieldArgType: _TypeAlias = _typing.Literal["assessment", b"assessment", "classroom_id", b"classroom_id", "student_id", b"student_id"]  # noqa: Y015
+    def ClearField(self, field_name: _ClearFieldArgType) -> None: ...
+    def WhichOneof(self, oneof_group: _Never) -> None: ...
+
+Global___ReportAssessmentRequest: _TypeAlias = ReportAssessmentRequest  # noqa: Y015
+
+@_typing.final
+class ReportAssessmentResponse(_message.Message):
+    """Errors: INVALID_ARGUMENT for a missing or UNSPECIFIED kind, a returns list of the wrong
+    length or with a non-finite value, an episode beyond the student's count;
+    FAILED_PRECONDITION for a student without an assessment plan, a PRETEST before
+    pretrain_episodes, a second assessment of a kind with other values, a FINAL before the
+    PRETEST. Nothing is stored then. A retry (the same kind, episode and returns) is
+    acknowledged with duplicate = true and applied once.
+    """
+
+    DESCRIPTOR: _descriptor.Descriptor
+
+    DUPLICATE_FIELD_NUMBER: _builtins.int
+    CHOICE_FIELD_NUMBER: _builtins.int
+    RESTART_STUDENT_FIELD_NUMBER: _builtins.int
+    JOINED_POOL_FIELD_NUMBER: _builtins.int
+    POOL_REFUSAL_FIELD_NUMBER: _builtins.int
+    duplicate: _builtins.bool
+    restart_student: _builtins.bool
+    """The teacher's restart_after_pretest: the trainer should re-initialise the learner."""
+    joined_pool: _builtins.bool
+    """True when this FINAL assessment made the student join the pool."""
+    pool_refusal: _builtins.str
+    """Why a FINAL assessment of a join_pool student did not make it join ("" otherwise),
+    e.g. its ALP-GMM has fitted no GMM yet; the assessment is recorded all the same.
+    """
+    @_builtins.property
+    def choice(self) -> Global___ClassroomChoice:
+        """Set when this PRETEST made a classroom-again teacher choose its elder (also after a
+        duplicate of that PRETEST).
+        """
+
+    def __init__(
+        self,
+        *,
+        duplicate: _builtins.bool = ...,
+        choice: Global___ClassroomChoice | None = ...,
+        restart_student: _builtins.bool = ...,
+        joined_pool: _builtins.bool = ...,
+        pool_refusal: _builtins.str = ...,
+    ) -> None: ...
+    _HasFieldArgType: _TypeAlias = _typing.Literal["choice", b"choice"]  # noqa: Y015
+    def HasField(self, field_name: _HasFieldArgType) -> _builtins.bool: ...
+    _ClearFieldArgType: _TypeAlias = _typing.Literal["choice", b"choice", "duplicate", b"duplicate", "joined_pool", b"joined_pool", "pool_refusal", b"pool_refusal", "restart_student", b"restart_student"]  # noqa: Y015
+    def ClearField(self, field_name: _ClearFieldArgType) -> None: ...
+    def WhichOneof(self, oneof_group: _Never) -> None: ...
+
+Global___ReportAssessmentResponse: _TypeAlias = ReportAssessmentResponse  # noqa: Y015
+
+@_typing.final
+class AddToPoolRequest(_message.Message):
+    DESCRIPTOR: _descriptor.Descriptor
+
+    CLASSROOM_ID_FIELD_NUMBER: _builtins.int
+    STUDENT_ID_FIELD_NUMBER: _builtins.int
+    classroom_id: _builtins.str
+    student_id: _builtins.str
+    def __init__(
+        self,
+        *,
+        classroom_id: _builtins.str = ...,
+        student_id: _builtins.str = ...,
+    ) -> None: ...
+    _HasFieldArgType: _TypeAlias = _Never  # noqa: Y015
+    def HasField(self, field_name: _HasFieldArgType) -> _builtins.bool: ...
+    _ClearFieldArgType: _TypeAlias = _typing.Literal["classroom_id", b"classroom_id", "student_id", b"student_id"]  # noqa: Y015
+    def ClearField(self, field_name: _ClearFieldArgType) -> None: ...
+    def WhichOneof(self, oneof_group: _Never) -> None: ...
+
+Global___AddToPoolRequest: _TypeAlias = AddToPoolRequest  # noqa: Y015
+
+@_typing.final
+class PoolMember(_message.Message):
+    """One elder of a classroom's pool."""
+
+    DESCRIPTOR: _descriptor.Descriptor
+
+    STUDENT_ID_FIELD_NUMBER: _builtins.int
+    KIND_FIELD_NUMBER: _builtins.int
+    PRETEST_EPISODE_FIELD_NUMBER: _builtins.int
+    PRETEST_SCORE_FIELD_NUMBER: _builtins.int
+    FINAL_SCORE_FIELD_NUMBER: _builtins.int
+    EPISODES_FIELD_NUMBER: _builtins.int
+    PRIOR_GMMS_FIELD_NUMBER: _builtins.int
+    POSITION_FIELD_NUMBER: _builtins.int
+    PRETEST_FIELD_NUMBER: _builtins.int
+    FINAL_FIELD_NUMBER: _builtins.int
+    student_id: _builtins.str
+    """The student it was (the elder's name)."""
+    kind: _builtins.str
+    pretest_episode: _builtins.int
+    """Its pre-test was taken at this count (its plan's pretrain_episodes)."""
+    pretest_score: _builtins.float
+    """Sums of its normalised pre-test and final profiles (each return mapped to [0, 1]
+    with the classroom's reward range, clipped).
+    """
+    final_score: _builtins.float
+    episodes: _builtins.int
+    """Episodes it had run when it joined, and the GMMs of its prior (C_raw)."""
+    prior_gmms: _builtins.int
+    position: _builtins.int
+    """Position in the pool (0 first); the pool only grows."""
+    @_builtins.property
+    def pretest(self) -> _containers.RepeatedScalarFieldContainer[_builtins.float]:
+        """Full profiles (raw returns), in the order of the pre-test tasks."""
+
+    @_builtins.property
+    def final(self) -> _containers.RepeatedScalarFieldContainer[_builtins.float]: ...
+    def __init__(
+        self,
+        *,
+        student_id: _builtins.str = ...,
+        kind: _builtins.str = ...,
+        pretest_episode: _builtins.int = ...,
+        pretest_score: _builtins.float = ...,
+        final_score: _builtins.float = ...,
+        episodes: _builtins.int = ...,
+        prior_gmms: _builtins.int = ...,
+        position: _builtins.int = ...,
+        pretest: _abc.Iterable[_builtins.float] | None = ...,
+        final: _abc.Iterable[_builtins.float] | None = ...,
+    ) -> None: ...
+    _HasFieldArgType: _TypeAlias = _Never  # noqa: Y015
+    def HasField(self, field_name: _HasFieldArgType) -> _builtins.bool: ...
+    _ClearFieldArgType: _TypeAlias = _typing.Literal["episodes", b"episodes", "final", b"final", "final_score", b"final_score", "kind", b"kind", "position", b"position", "pretest", b"pretest", "pretest_episode", b"pretest_episode", "pretest_score", b"pretest_score", "prior_gmms", b"prior_gmms", "student_id", b"student_id"]  # noqa: Y015
+    def ClearField(self, field_name: _ClearFieldArgType) -> None: ...
+    def WhichOneof(self, oneof_group: _Never) -> None: ...
+
+Global___PoolMember: _TypeAlias = PoolMember  # noqa: Y015
+
+@_typing.final
+class GetPoolRequest(_message.Message):
+    DESCRIPTOR: _descriptor.Descriptor
+
+    CLASSROOM_ID_FIELD_NUMBER: _builtins.int
+    classroom_id: _builtins.str
+    def __init__(
+        self,
+        *,
+        classroom_id: _builtins.str = ...,
+    ) -> None: ...
+    _HasFieldArgType: _TypeAlias = _Never  # noqa: Y015
+    def HasField(self, field_name: _HasFieldArgType) -> _builtins.bool: ...
+    _ClearFieldArgType: _TypeAlias = _typing.Literal["classroom_id", b"classroom_id"]  # noqa: Y015
+    def ClearField(self, field_name: _ClearFieldArgType) -> None: ...
+    def WhichOneof(self, oneof_group: _Never) -> None: ...
+
+Global___GetPoolRequest: _TypeAlias = GetPoolRequest  # noqa: Y015
+
+@_typing.final
+class Pool(_message.Message):
+    DESCRIPTOR: _descriptor.Descriptor
+
+    CLASSROOM_ID_FIELD_NUMBER: _builtins.int
+    MEMBERS_FIELD_NUMBER: _builtins.int
+    classroom_id: _builtins.str
+    @_builtins.property
+    def members(self) -> _containers.RepeatedCompositeFieldContainer[Global___PoolMember]: ...
+    def __init__(
+        self,
+        *,
+        classroom_id: _builtins.str = ...,
+        members: _abc.Iterable[Global___PoolMember] | None = ...,
+    ) -> None: ...
+    _HasFieldArgType: _TypeAlias = _Never  # noqa: Y015
+    def HasField(self, field_name: _HasFieldArgType) -> _builtins.bool: ...
+    _ClearFieldArgType: _TypeAlias = _typing.Literal["classroom_id", b"classroom_id", "members", b"members"]  # noqa: Y015
+    def ClearField(self, field_name: _ClearFieldArgType) -> None: ...
+    def WhichOneof(self, oneof_group: _Never) -> None: ...
+
+Global___Pool: _TypeAlias = Pool  # noqa: Y015
+
+@_typing.final
+class Neighbour(_message.Message):
+    """One of the k elders nearest to a student by pre-test profile."""
+
+    DESCRIPTOR: _descriptor.Descriptor
+
+    ELDER_FIELD_NUMBER: _builtins.int
+    DISTANCE_FIELD_NUMBER: _builtins.int
+    SCORE_FIELD_NUMBER: _builtins.int
+    elder: _builtins.str
+    distance: _builtins.float
+    """Euclidean distance between the normalised pre-test profiles."""
+    score: _builtins.float
+    """The sum of its normalised final profile, rounded to 2 decimals."""
+    def __init__(
+        self,
+        *,
+        elder: _builtins.str = ...,
+        distance: _builtins.float = ...,
+        score: _builtins.float = ...,
+    ) -> None: ...
+    _HasFieldArgType: _TypeAlias = _Never  # noqa: Y015
+    def HasField(self, field_name: _HasFieldArgType) -> _builtins.bool: ...
+    _ClearFieldArgType: _TypeAlias = _typing.Literal["distance", b"distance", "elder", b"elder", "score", b"score"]  # noqa: Y015
+    def ClearField(self, field_name: _ClearFieldArgType) -> None: ...
+    def WhichOneof(self, oneof_group: _Never) -> None: ...
+
+Global___Neighbour: _TypeAlias = Neighbour  # noqa: Y015
+
+@_typing.final
+class ClassroomChoice(_message.Message):
+    """A classroom-again student's classroom and, after its pre-test, its choice and why."""
+
+    DESCRIPTOR: _descriptor.Descriptor
+
+    @_typing.final
+    class ExcludedEntry(_message.Message):
+        DESCRIPTOR: _descriptor.Descriptor
+
+        KEY_FIELD_NUMBER: _builtins.int
+        VALUE_FIELD_NUMBER: _builtins.int
+        key: _builtins.str
+        value: _builtins.str
+        def __init__(
+            self,
+            *,
+            key: _builtins.str = ...,
+            value: _builtins.str = ...,
+        ) -> None: ...
+        _HasFieldArgType: _TypeAlias = _Never  # noqa: Y015
+        def HasField(self, field_name: _HasFieldArgType) -> _builtins.bool: ...
+        _ClearFieldArgType: _TypeAlias = _typing.Literal["key", b"key", "value", b"value"]  # noqa: Y015
+        def ClearField(self, field_name: _ClearFieldArgType) -> None: ...
+        def WhichOneof(self, oneof_group: _Never) -> None: ...
+
+    ELDERS_FIELD_NUMBER: _builtins.int
+    EXCLUDED_FIELD_NUMBER: _builtins.int
+    K_FIELD_NUMBER: _builtins.int
+    PRETRAIN_EPISODES_FIELD_NUMBER: _builtins.int
+    PRETEST_DUE_FIELD_NUMBER: _builtins.int
+    ELDER_FIELD_NUMBER: _builtins.int
+    PRETEST_EPISODE_FIELD_NUMBER: _builtins.int
+    NEIGHBOURS_FIELD_NUMBER: _builtins.int
+    k: _builtins.int
+    pretrain_episodes: _builtins.int
+    pretest_due: _builtins.bool
+    """Pre-training is over and the PRETEST has not arrived."""
+    elder: _builtins.str
+    """After the PRETEST: the chosen elder ("" before), the student's episode count at it,
+    and the k nearest admitted elders, nearest first; the chosen one has the best score
+    (ties go to the nearer).
+    """
+    pretest_episode: _builtins.int
+    @_builtins.property
+    def elders(self) -> _containers.RepeatedScalarFieldContainer[_builtins.str]:
+        """The elders frozen for this student at AddStudent, in pool order."""
+
+    @_builtins.property
+    def excluded(self) -> _containers.ScalarMap[_builtins.str, _builtins.str]:
+        """Elders set aside by the admission rule, with the reason."""
+
+    @_builtins.property
+    def neighbours(self) -> _containers.RepeatedCompositeFieldContainer[Global___Neighbour]: ...
+    def __init__(
+        self,
+        *,
+        elders: _abc.Iterable[_builtins.str] | None = ...,
+        excluded: _abc.Mapping[_builtins.str, _builtins.str] | None = ...,
+        k: _builtins.int = ...,
+        pretrain_episodes: _builtins.int = ...,
+        pretest_due: _builtins.bool = ...,
+        elder: _builtins.str = ...,
+        pretest_episode: _builtins.int = ...,
+        neighbours: _abc.Iterable[Global___Neighbour] | None = ...,
+    ) -> None: ...
+    _HasFieldArgType: _TypeAlias = _Never  # noqa: Y015
+    def HasField(self, field_name: _HasFieldArgType) -> _builtins.bool: ...
+    _ClearFieldArgType: _TypeAlias = _typing.Literal["elder", b"elder", "elders", b"elders", "excluded", b"excluded", "k", b"k", "neighbours", b"neighbours", "pretest_due", b"pretest_due", "pretest_episode", b"pretest_episode", "pretrain_episodes", b"pretrain_episodes"]  # noqa: Y015
+    def ClearField(self, field_name: _ClearFieldArgType) -> None: ...
+    def WhichOneof(self, oneof_group: _Never) -> None: ...
+
+Global___ClassroomChoice: _TypeAlias = ClassroomChoice  # noqa: Y015
 
 @_typing.final
 class Student(_message.Message):
@@ -331,6 +810,8 @@ class Student(_message.Message):
     OUTSTANDING_TASKS_FIELD_NUMBER: _builtins.int
     PRIOR_ORIGIN_FIELD_NUMBER: _builtins.int
     UNAVAILABLE_FIELD_NUMBER: _builtins.int
+    ASSESSMENTS_FIELD_NUMBER: _builtins.int
+    IN_POOL_FIELD_NUMBER: _builtins.int
     classroom_id: _builtins.str
     student_id: _builtins.str
     episodes: _builtins.int
@@ -346,8 +827,14 @@ class Student(_message.Message):
     cannot be read or replayed. The other fields then hold what the listing knows without
     loading it, and the student's own calls answer DATA_LOSS with the same reason.
     """
+    in_pool: _builtins.bool
+    """True once it is an elder of its classroom's pool."""
     @_builtins.property
     def teacher(self) -> Global___TeacherSpec: ...
+    @_builtins.property
+    def assessments(self) -> Global___AssessmentPlan:
+        """Its assessment plan (without tasks or taken), when it has one."""
+
     def __init__(
         self,
         *,
@@ -359,10 +846,12 @@ class Student(_message.Message):
         outstanding_tasks: _builtins.int = ...,
         prior_origin: _builtins.str = ...,
         unavailable: _builtins.str = ...,
+        assessments: Global___AssessmentPlan | None = ...,
+        in_pool: _builtins.bool = ...,
     ) -> None: ...
-    _HasFieldArgType: _TypeAlias = _typing.Literal["teacher", b"teacher"]  # noqa: Y015
+    _HasFieldArgType: _TypeAlias = _typing.Literal["assessments", b"assessments", "teacher", b"teacher"]  # noqa: Y015
     def HasField(self, field_name: _HasFieldArgType) -> _builtins.bool: ...
-    _ClearFieldArgType: _TypeAlias = _typing.Literal["classroom_id", b"classroom_id", "episodes", b"episodes", "outstanding_tasks", b"outstanding_tasks", "prior_origin", b"prior_origin", "student_id", b"student_id", "tasks_issued", b"tasks_issued", "teacher", b"teacher", "unavailable", b"unavailable"]  # noqa: Y015
+    _ClearFieldArgType: _TypeAlias = _typing.Literal["assessments", b"assessments", "classroom_id", b"classroom_id", "episodes", b"episodes", "in_pool", b"in_pool", "outstanding_tasks", b"outstanding_tasks", "prior_origin", b"prior_origin", "student_id", b"student_id", "tasks_issued", b"tasks_issued", "teacher", b"teacher", "unavailable", b"unavailable"]  # noqa: Y015
     def ClearField(self, field_name: _ClearFieldArgType) -> None: ...
     def WhichOneof(self, oneof_group: _Never) -> None: ...
 
@@ -525,6 +1014,7 @@ class AddStudentRequest(_message.Message):
     STUDENT_ID_FIELD_NUMBER: _builtins.int
     TEACHER_FIELD_NUMBER: _builtins.int
     PRIOR_FIELD_NUMBER: _builtins.int
+    ASSESSMENTS_FIELD_NUMBER: _builtins.int
     classroom_id: _builtins.str
     student_id: _builtins.str
     """1 to 128 characters from [A-Za-z0-9._-]."""
@@ -532,7 +1022,16 @@ class AddStudentRequest(_message.Message):
     def teacher(self) -> Global___TeacherSpec: ...
     @_builtins.property
     def prior(self) -> Global___PriorSource:
-        """Required for IN and AGAIN teachers, refused for the others."""
+        """Required for IN and AGAIN teachers (from_student or uploaded) and for
+        classroom-again (classroom), refused for the others.
+        """
+
+    @_builtins.property
+    def assessments(self) -> Global___AssessmentPlan:
+        """Assessments this student takes (classroom teaching). A classroom-again student's
+        plan follows its hyperparameters pretest_grid and pretrain_episodes (a plan given
+        here must agree; its join_pool and kind are kept). Absent: none for other teachers.
+        """
 
     def __init__(
         self,
@@ -541,10 +1040,11 @@ class AddStudentRequest(_message.Message):
         student_id: _builtins.str = ...,
         teacher: Global___TeacherSpec | None = ...,
         prior: Global___PriorSource | None = ...,
+        assessments: Global___AssessmentPlan | None = ...,
     ) -> None: ...
-    _HasFieldArgType: _TypeAlias = _typing.Literal["prior", b"prior", "teacher", b"teacher"]  # noqa: Y015
+    _HasFieldArgType: _TypeAlias = _typing.Literal["assessments", b"assessments", "prior", b"prior", "teacher", b"teacher"]  # noqa: Y015
     def HasField(self, field_name: _HasFieldArgType) -> _builtins.bool: ...
-    _ClearFieldArgType: _TypeAlias = _typing.Literal["classroom_id", b"classroom_id", "prior", b"prior", "student_id", b"student_id", "teacher", b"teacher"]  # noqa: Y015
+    _ClearFieldArgType: _TypeAlias = _typing.Literal["assessments", b"assessments", "classroom_id", b"classroom_id", "prior", b"prior", "student_id", b"student_id", "teacher", b"teacher"]  # noqa: Y015
     def ClearField(self, field_name: _ClearFieldArgType) -> None: ...
     def WhichOneof(self, oneof_group: _Never) -> None: ...
 
@@ -929,6 +1429,7 @@ class CurriculumState(_message.Message):
     RECENT_FIELD_NUMBER: _builtins.int
     TASKS_ISSUED_FIELD_NUMBER: _builtins.int
     VERSION_FIELD_NUMBER: _builtins.int
+    CLASSROOM_CHOICE_FIELD_NUMBER: _builtins.int
     classroom_id: _builtins.str
     student_id: _builtins.str
     algorithm: _builtins.str
@@ -952,6 +1453,10 @@ class CurriculumState(_message.Message):
     def recent(self) -> _containers.RepeatedCompositeFieldContainer[Global___RecentEpisode]:
         """The most recent episodes, oldest first."""
 
+    @_builtins.property
+    def classroom_choice(self) -> Global___ClassroomChoice:
+        """classroom-again students only: the classroom and the elder chosen at the pre-test."""
+
     def __init__(
         self,
         *,
@@ -968,10 +1473,11 @@ class CurriculumState(_message.Message):
         recent: _abc.Iterable[Global___RecentEpisode] | None = ...,
         tasks_issued: _builtins.int = ...,
         version: _builtins.int = ...,
+        classroom_choice: Global___ClassroomChoice | None = ...,
     ) -> None: ...
-    _HasFieldArgType: _TypeAlias = _typing.Literal["_in_index", b"_in_index", "_in_length", b"_in_length", "in_index", b"in_index", "in_length", b"in_length"]  # noqa: Y015
+    _HasFieldArgType: _TypeAlias = _typing.Literal["_in_index", b"_in_index", "_in_length", b"_in_length", "classroom_choice", b"classroom_choice", "in_index", b"in_index", "in_length", b"in_length"]  # noqa: Y015
     def HasField(self, field_name: _HasFieldArgType) -> _builtins.bool: ...
-    _ClearFieldArgType: _TypeAlias = _typing.Literal["_in_index", b"_in_index", "_in_length", b"_in_length", "algorithm", b"algorithm", "classroom_id", b"classroom_id", "episodes", b"episodes", "extra", b"extra", "fit_count", b"fit_count", "gaussians", b"gaussians", "in_index", b"in_index", "in_length", b"in_length", "random_ratio", b"random_ratio", "recent", b"recent", "student_id", b"student_id", "tasks_issued", b"tasks_issued", "version", b"version"]  # noqa: Y015
+    _ClearFieldArgType: _TypeAlias = _typing.Literal["_in_index", b"_in_index", "_in_length", b"_in_length", "algorithm", b"algorithm", "classroom_choice", b"classroom_choice", "classroom_id", b"classroom_id", "episodes", b"episodes", "extra", b"extra", "fit_count", b"fit_count", "gaussians", b"gaussians", "in_index", b"in_index", "in_length", b"in_length", "random_ratio", b"random_ratio", "recent", b"recent", "student_id", b"student_id", "tasks_issued", b"tasks_issued", "version", b"version"]  # noqa: Y015
     def ClearField(self, field_name: _ClearFieldArgType) -> None: ...
     _WhichOneofReturnType__in_index: _TypeAlias = _typing.Literal["in_index"]  # noqa: Y015
     _WhichOneofArgType__in_index: _TypeAlias = _typing.Literal["_in_index", b"_in_index"]  # noqa: Y015

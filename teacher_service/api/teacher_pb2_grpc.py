@@ -94,6 +94,26 @@ class TeacherServiceStub:
                 request_serializer=classroom_dot_v1_dot_teacher__pb2.WatchCurriculumRequest.SerializeToString,
                 response_deserializer=classroom_dot_v1_dot_teacher__pb2.CurriculumState.FromString,
                 _registered_method=True)
+        self.GetAssessmentPlan = channel.unary_unary(
+                '/classroom.v1.TeacherService/GetAssessmentPlan',
+                request_serializer=classroom_dot_v1_dot_teacher__pb2.GetAssessmentPlanRequest.SerializeToString,
+                response_deserializer=classroom_dot_v1_dot_teacher__pb2.AssessmentPlan.FromString,
+                _registered_method=True)
+        self.ReportAssessment = channel.unary_unary(
+                '/classroom.v1.TeacherService/ReportAssessment',
+                request_serializer=classroom_dot_v1_dot_teacher__pb2.ReportAssessmentRequest.SerializeToString,
+                response_deserializer=classroom_dot_v1_dot_teacher__pb2.ReportAssessmentResponse.FromString,
+                _registered_method=True)
+        self.AddToPool = channel.unary_unary(
+                '/classroom.v1.TeacherService/AddToPool',
+                request_serializer=classroom_dot_v1_dot_teacher__pb2.AddToPoolRequest.SerializeToString,
+                response_deserializer=classroom_dot_v1_dot_teacher__pb2.PoolMember.FromString,
+                _registered_method=True)
+        self.GetPool = channel.unary_unary(
+                '/classroom.v1.TeacherService/GetPool',
+                request_serializer=classroom_dot_v1_dot_teacher__pb2.GetPoolRequest.SerializeToString,
+                response_deserializer=classroom_dot_v1_dot_teacher__pb2.Pool.FromString,
+                _registered_method=True)
 
 
 class TeacherServiceServicer:
@@ -176,6 +196,36 @@ class TeacherServiceServicer:
         context.set_details('Method not implemented!')
         raise NotImplementedError('Method not implemented!')
 
+    def GetAssessmentPlan(self, request, context):
+        """Classroom teaching. The student's assessment plan with its pre-test tasks.
+        """
+        context.set_code(grpc.StatusCode.UNIMPLEMENTED)
+        context.set_details('Method not implemented!')
+        raise NotImplementedError('Method not implemented!')
+
+    def ReportAssessment(self, request, context):
+        """Record an assessment durably (in the student's event log, in order with its
+        episodes); a classroom-again student's PRETEST makes the service choose its elder.
+        """
+        context.set_code(grpc.StatusCode.UNIMPLEMENTED)
+        context.set_details('Method not implemented!')
+        raise NotImplementedError('Method not implemented!')
+
+    def AddToPool(self, request, context):
+        """Mark a student as an elder of its classroom's pool (it needs its PRETEST and FINAL
+        assessments and a fitted ALP-GMM curriculum); ALREADY_EXISTS if it is one.
+        """
+        context.set_code(grpc.StatusCode.UNIMPLEMENTED)
+        context.set_details('Method not implemented!')
+        raise NotImplementedError('Method not implemented!')
+
+    def GetPool(self, request, context):
+        """The classroom's pool of elders, in the order they joined.
+        """
+        context.set_code(grpc.StatusCode.UNIMPLEMENTED)
+        context.set_details('Method not implemented!')
+        raise NotImplementedError('Method not implemented!')
+
 
 def add_TeacherServiceServicer_to_server(servicer, server):
     rpc_method_handlers = {
@@ -238,6 +288,26 @@ def add_TeacherServiceServicer_to_server(servicer, server):
                     servicer.WatchCurriculum,
                     request_deserializer=classroom_dot_v1_dot_teacher__pb2.WatchCurriculumRequest.FromString,
                     response_serializer=classroom_dot_v1_dot_teacher__pb2.CurriculumState.SerializeToString,
+            ),
+            'GetAssessmentPlan': grpc.unary_unary_rpc_method_handler(
+                    servicer.GetAssessmentPlan,
+                    request_deserializer=classroom_dot_v1_dot_teacher__pb2.GetAssessmentPlanRequest.FromString,
+                    response_serializer=classroom_dot_v1_dot_teacher__pb2.AssessmentPlan.SerializeToString,
+            ),
+            'ReportAssessment': grpc.unary_unary_rpc_method_handler(
+                    servicer.ReportAssessment,
+                    request_deserializer=classroom_dot_v1_dot_teacher__pb2.ReportAssessmentRequest.FromString,
+                    response_serializer=classroom_dot_v1_dot_teacher__pb2.ReportAssessmentResponse.SerializeToString,
+            ),
+            'AddToPool': grpc.unary_unary_rpc_method_handler(
+                    servicer.AddToPool,
+                    request_deserializer=classroom_dot_v1_dot_teacher__pb2.AddToPoolRequest.FromString,
+                    response_serializer=classroom_dot_v1_dot_teacher__pb2.PoolMember.SerializeToString,
+            ),
+            'GetPool': grpc.unary_unary_rpc_method_handler(
+                    servicer.GetPool,
+                    request_deserializer=classroom_dot_v1_dot_teacher__pb2.GetPoolRequest.FromString,
+                    response_serializer=classroom_dot_v1_dot_teacher__pb2.Pool.SerializeToString,
             ),
     }
     generic_handler = grpc.method_handlers_generic_handler(
@@ -564,6 +634,114 @@ class TeacherService:
             '/classroom.v1.TeacherService/WatchCurriculum',
             classroom_dot_v1_dot_teacher__pb2.WatchCurriculumRequest.SerializeToString,
             classroom_dot_v1_dot_teacher__pb2.CurriculumState.FromString,
+            options,
+            channel_credentials,
+            insecure,
+            call_credentials,
+            compression,
+            wait_for_ready,
+            timeout,
+            metadata,
+            _registered_method=True)
+
+    @staticmethod
+    def GetAssessmentPlan(request,
+            target,
+            options=(),
+            channel_credentials=None,
+            call_credentials=None,
+            insecure=False,
+            compression=None,
+            wait_for_ready=None,
+            timeout=None,
+            metadata=None):
+        return grpc.experimental.unary_unary(
+            request,
+            target,
+            '/classroom.v1.TeacherService/GetAssessmentPlan',
+            classroom_dot_v1_dot_teacher__pb2.GetAssessmentPlanRequest.SerializeToString,
+            classroom_dot_v1_dot_teacher__pb2.AssessmentPlan.FromString,
+            options,
+            channel_credentials,
+            insecure,
+            call_credentials,
+            compression,
+            wait_for_ready,
+            timeout,
+            metadata,
+            _registered_method=True)
+
+    @staticmethod
+    def ReportAssessment(request,
+            target,
+            options=(),
+            channel_credentials=None,
+            call_credentials=None,
+            insecure=False,
+            compression=None,
+            wait_for_ready=None,
+            timeout=None,
+            metadata=None):
+        return grpc.experimental.unary_unary(
+            request,
+            target,
+            '/classroom.v1.TeacherService/ReportAssessment',
+            classroom_dot_v1_dot_teacher__pb2.ReportAssessmentRequest.SerializeToString,
+            classroom_dot_v1_dot_teacher__pb2.ReportAssessmentResponse.FromString,
+            options,
+            channel_credentials,
+            insecure,
+            call_credentials,
+            compression,
+            wait_for_ready,
+            timeout,
+            metadata,
+            _registered_method=True)
+
+    @staticmethod
+    def AddToPool(request,
+            target,
+            options=(),
+            channel_credentials=None,
+            call_credentials=None,
+            insecure=False,
+            compression=None,
+            wait_for_ready=None,
+            timeout=None,
+            metadata=None):
+        return grpc.experimental.unary_unary(
+            request,
+            target,
+            '/classroom.v1.TeacherService/AddToPool',
+            classroom_dot_v1_dot_teacher__pb2.AddToPoolRequest.SerializeToString,
+            classroom_dot_v1_dot_teacher__pb2.PoolMember.FromString,
+            options,
+            channel_credentials,
+            insecure,
+            call_credentials,
+            compression,
+            wait_for_ready,
+            timeout,
+            metadata,
+            _registered_method=True)
+
+    @staticmethod
+    def GetPool(request,
+            target,
+            options=(),
+            channel_credentials=None,
+            call_credentials=None,
+            insecure=False,
+            compression=None,
+            wait_for_ready=None,
+            timeout=None,
+            metadata=None):
+        return grpc.experimental.unary_unary(
+            request,
+            target,
+            '/classroom.v1.TeacherService/GetPool',
+            classroom_dot_v1_dot_teacher__pb2.GetPoolRequest.SerializeToString,
+            classroom_dot_v1_dot_teacher__pb2.Pool.FromString,
             options,
             channel_credentials,
             insecure,

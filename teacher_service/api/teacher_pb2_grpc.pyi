@@ -62,6 +62,18 @@ class TeacherServiceStub:
     """The student's C_raw/R_raw prior, for IN/AGAIN students."""
     WatchCurriculum: _grpc.UnaryStreamMultiCallable[_teacher_pb2.WatchCurriculumRequest, _teacher_pb2.CurriculumState]
     """The current state now, then again on every refit or curriculum advance."""
+    GetAssessmentPlan: _grpc.UnaryUnaryMultiCallable[_teacher_pb2.GetAssessmentPlanRequest, _teacher_pb2.AssessmentPlan]
+    """Classroom teaching. The student's assessment plan with its pre-test tasks."""
+    ReportAssessment: _grpc.UnaryUnaryMultiCallable[_teacher_pb2.ReportAssessmentRequest, _teacher_pb2.ReportAssessmentResponse]
+    """Record an assessment durably (in the student's event log, in order with its
+    episodes); a classroom-again student's PRETEST makes the service choose its elder.
+    """
+    AddToPool: _grpc.UnaryUnaryMultiCallable[_teacher_pb2.AddToPoolRequest, _teacher_pb2.PoolMember]
+    """Mark a student as an elder of its classroom's pool (it needs its PRETEST and FINAL
+    assessments and a fitted ALP-GMM curriculum); ALREADY_EXISTS if it is one.
+    """
+    GetPool: _grpc.UnaryUnaryMultiCallable[_teacher_pb2.GetPoolRequest, _teacher_pb2.Pool]
+    """The classroom's pool of elders, in the order they joined."""
 
 @_typing.type_check_only
 class TeacherServiceAsyncStub(TeacherServiceStub):
@@ -83,6 +95,18 @@ class TeacherServiceAsyncStub(TeacherServiceStub):
     """The student's C_raw/R_raw prior, for IN/AGAIN students."""
     WatchCurriculum: _aio.UnaryStreamMultiCallable[_teacher_pb2.WatchCurriculumRequest, _teacher_pb2.CurriculumState]  # type: ignore[assignment]
     """The current state now, then again on every refit or curriculum advance."""
+    GetAssessmentPlan: _aio.UnaryUnaryMultiCallable[_teacher_pb2.GetAssessmentPlanRequest, _teacher_pb2.AssessmentPlan]  # type: ignore[assignment]
+    """Classroom teaching. The student's assessment plan with its pre-test tasks."""
+    ReportAssessment: _aio.UnaryUnaryMultiCallable[_teacher_pb2.ReportAssessmentRequest, _teacher_pb2.ReportAssessmentResponse]  # type: ignore[assignment]
+    """Record an assessment durably (in the student's event log, in order with its
+    episodes); a classroom-again student's PRETEST makes the service choose its elder.
+    """
+    AddToPool: _aio.UnaryUnaryMultiCallable[_teacher_pb2.AddToPoolRequest, _teacher_pb2.PoolMember]  # type: ignore[assignment]
+    """Mark a student as an elder of its classroom's pool (it needs its PRETEST and FINAL
+    assessments and a fitted ALP-GMM curriculum); ALREADY_EXISTS if it is one.
+    """
+    GetPool: _aio.UnaryUnaryMultiCallable[_teacher_pb2.GetPoolRequest, _teacher_pb2.Pool]  # type: ignore[assignment]
+    """The classroom's pool of elders, in the order they joined."""
 
 class TeacherServiceServicer(metaclass=_abc_1.ABCMeta):
     @_abc_1.abstractmethod
@@ -173,5 +197,41 @@ class TeacherServiceServicer(metaclass=_abc_1.ABCMeta):
         context: _ServicerContext,
     ) -> _typing.Union[_abc.Iterator[_teacher_pb2.CurriculumState], _abc.AsyncIterator[_teacher_pb2.CurriculumState]]:
         """The current state now, then again on every refit or curriculum advance."""
+
+    @_abc_1.abstractmethod
+    def GetAssessmentPlan(
+        self,
+        request: _teacher_pb2.GetAssessmentPlanRequest,
+        context: _ServicerContext,
+    ) -> _typing.Union[_teacher_pb2.AssessmentPlan, _abc.Awaitable[_teacher_pb2.AssessmentPlan]]:
+        """Classroom teaching. The student's assessment plan with its pre-test tasks."""
+
+    @_abc_1.abstractmethod
+    def ReportAssessment(
+        self,
+        request: _teacher_pb2.ReportAssessmentRequest,
+        context: _ServicerContext,
+    ) -> _typing.Union[_teacher_pb2.ReportAssessmentResponse, _abc.Awaitable[_teacher_pb2.ReportAssessmentResponse]]:
+        """Record an assessment durably (in the student's event log, in order with its
+        episodes); a classroom-again student's PRETEST makes the service choose its elder.
+        """
+
+    @_abc_1.abstractmethod
+    def AddToPool(
+        self,
+        request: _teacher_pb2.AddToPoolRequest,
+        context: _ServicerContext,
+    ) -> _typing.Union[_teacher_pb2.PoolMember, _abc.Awaitable[_teacher_pb2.PoolMember]]:
+        """Mark a student as an elder of its classroom's pool (it needs its PRETEST and FINAL
+        assessments and a fitted ALP-GMM curriculum); ALREADY_EXISTS if it is one.
+        """
+
+    @_abc_1.abstractmethod
+    def GetPool(
+        self,
+        request: _teacher_pb2.GetPoolRequest,
+        context: _ServicerContext,
+    ) -> _typing.Union[_teacher_pb2.Pool, _abc.Awaitable[_teacher_pb2.Pool]]:
+        """The classroom's pool of elders, in the order they joined."""
 
 def add_TeacherServiceServicer_to_server(servicer: TeacherServiceServicer, server: _typing.Union[_grpc.Server, _aio.Server]) -> None: ...

@@ -29,23 +29,34 @@ from teacher_service.errors import (
     ResourceExhaustedError,
 )
 from teacher_service.models import (
+    Assessment,
+    AssessmentAck,
+    AssessmentPlan,
     ClassroomInfo,
     ClassroomSpec,
     CurriculumView,
     IssuedTask,
+    PoolMember,
     ReportAck,
     StudentInfo,
     TeacherSpec,
 )
 from teacher_service.offload import RefitPool
+from teacher_service.registry.assessments import Assessments, plan_with_tasks
 from teacher_service.registry.durability import Durability
 from teacher_service.registry.episodes import Episodes
 from teacher_service.registry.limits import Limits
 from teacher_service.registry.loading import Loader, restore
+from teacher_service.registry.pool import Pools
 from teacher_service.registry.student import Student, new_teacher
-from teacher_service.registry.validation import check_id, check_seed, checked_classroom
+from teacher_service.registry.validation import (
+    check_id,
+    check_seed,
+    checked_classroom,
+    checked_plan,
+)
 from teacher_service.store import Store, StudentRow
-from teacher_service.teachers import needs_prior
+from teacher_service.teachers import needs_classroom, needs_prior, teacher_hyperparameters
 
 __all__ = ["BLOCKING_THREADS", "LoadStatus", "Registry", "Watch"]
 
@@ -109,6 +120,9 @@ class Registry:
                 (spec["reward_range"][0], spec["reward_range"][1]),
             )
             self._students[classroom_id] = {}
+        ranges = {cid: spec.reward_range for cid, spec in self._classrooms.items()}
+        self.pools = Pools(store.pool(), ranges)
+        self.assessments = Assessments(self.episodes, self.pools)
         self._next_key = store.next_student_key()
         self.loader = Loader(store, store.students(), self._restore, self._install)
 
@@ -119,6 +133,7 @@ class Registry:
         return restore(self.store, row, classroom, self.limits, self._fitter)
 
     def _install(self, student: Student) -> None:
+        student.in_pool = self.pools.has(student.classroom.classroom_id, student.student_id)
         self._students[student.classroom.classroom_id][student.student_id] = student
 
     @property
@@ -193,6 +208,7 @@ class Registry:
             students = self._students.pop(classroom_id)
             del self._classrooms[classroom_id]
             self.loader.forget_classroom(classroom_id)
+            self.pools.forget(classroom_id)
             for student in students.values():
                 # In its turn: a report being applied now logs its events before these.
                 async with student.turn:
@@ -210,14 +226,22 @@ class Registry:
         spec: TeacherSpec,
         prior: dict[str, Any] | None = None,
         prior_from: str | None = None,
+        from_pool: Sequence[str] | None = None,
+        assessments: AssessmentPlan | None = None,
     ) -> StudentInfo:
-        """Add a student; its prior is ``prior`` (uploaded) or ``prior_from``'s export."""
+        """Add a student; its prior is ``prior`` (uploaded), ``prior_from``'s export, or
+        (classroom-again) the classroom's pool, restricted to the kinds ``from_pool``
+        names (all when empty); ``assessments``: the assessments it takes."""
         self.durability.check_usable()
         check_id("student", student_id)
         classroom = self._classroom(classroom_id)
         check_seed(spec)
-        if prior is not None and prior_from is not None:
-            raise ValueError("give either an uploaded prior or a student to take it from, not both")
+        given = [x is not None for x in (prior, prior_from, from_pool)]
+        if sum(given) > 1:
+            raise ValueError(
+                "give one prior source: an uploaded prior, a student to take it from, or "
+                "the classroom's pool"
+            )
         origin = ""
         if prior_from is not None:
             prior = await self._prior_of(classroom_id, prior_from)
@@ -229,7 +253,30 @@ class Registry:
                 f"teacher {spec.algorithm!r} needs a prior: take it from another student of "
                 "the classroom (from_student) or upload one"
             )
+        plan = assessments
+        if needs_classroom(spec.algorithm):
+            if from_pool is None:
+                raise ValueError(
+                    f"teacher {spec.algorithm!r} chooses its prior among the classroom's "
+                    "elders: add it with the classroom's pool as its prior source"
+                )
+            plan = self._classroom_plan(spec, assessments)
+            prior = self.pools.frozen_for(classroom_id, from_pool, plan.pretrain_episodes)
+            kinds = ",".join(sorted(set(from_pool)))
+            origin = f"classroom:{kinds}" if kinds else "classroom"
+        elif from_pool is not None:
+            raise ValueError(
+                f"only classroom teachers take the classroom's pool as prior source, not "
+                f"{spec.algorithm!r}"
+            )
+        if plan is not None:
+            checked_plan(plan, classroom)
         teacher = new_teacher(classroom, spec, prior, self._fitter)
+        if plan is not None and plan.join_pool:
+            try:
+                teacher.export_prior()
+            except ValueError as error:
+                raise ValueError(f"join_pool: {error}") from None
         async with self._catalogue:
             if classroom_id not in self._students:
                 raise NotFoundError(f"classroom {classroom_id!r} was deleted")
@@ -250,6 +297,7 @@ class Registry:
                 "seed": spec.seed,
                 "hyperparameters": spec.hyperparameters,
                 "prior_origin": origin,
+                **({} if plan is None else {"assessments": plan.to_stored()}),
             }
             row = StudentRow(key, classroom_id, student_id, stored, prior)
             await self.durability.committed(self.durability.queue(Store.ops_put_student(row)))
@@ -258,8 +306,28 @@ class Registry:
                 key, classroom, student_id, spec, origin, teacher, self.limits.recent_kept, prior
             )
             student.max_outstanding = self.limits.max_outstanding_tasks
+            student.plan = plan
             self._students[classroom_id][student_id] = student
             return student.info()
+
+    @staticmethod
+    def _classroom_plan(spec: TeacherSpec, given: AssessmentPlan | None) -> AssessmentPlan:
+        """A classroom-again student's plan: its teacher's pre-test, the given label and
+        join_pool (a given grid or pre-training length must agree with the teacher's)."""
+        values = {**teacher_hyperparameters(spec.algorithm), **spec.hyperparameters}
+        grid, pretrain = int(values["pretest_grid"]), int(values["pretrain_episodes"])
+        if given is not None:
+            for name, ours, theirs in (
+                ("pretest_grid", grid, given.pretest_grid),
+                ("pretrain_episodes", pretrain, given.pretrain_episodes),
+            ):
+                if theirs and theirs != ours:
+                    raise ValueError(
+                        f"the assessment plan's {name} ({theirs}) differs from the "
+                        f"teacher's hyperparameter ({ours}); leave it 0 or make them agree"
+                    )
+        join = given is not None and given.join_pool
+        return AssessmentPlan(grid, pretrain, join, "" if given is None else given.kind)
 
     async def _prior_of(self, classroom_id: str, student_id: str) -> dict[str, Any]:
         source = await self.student(classroom_id, student_id)
@@ -327,6 +395,32 @@ class Registry:
         if self._loaded(classroom_id, student_id) is None:
             if (classroom_id, student_id) not in self.loader:
                 raise self._no_student(classroom_id, student_id)
+
+    # -- classroom teaching ----------------------------------------------------------------
+
+    async def assessment_plan(self, classroom_id: str, student_id: str) -> AssessmentPlan:
+        """The student's plan with its pre-test tasks and the assessments taken."""
+        student = await self.student(classroom_id, student_id)
+        async with student.turn:
+            return plan_with_tasks(student)
+
+    async def report_assessment(
+        self, classroom_id: str, student_id: str, assessment: Assessment
+    ) -> AssessmentAck:
+        """Record an assessment (see :class:`.assessments.Assessments`)."""
+        self.durability.check_usable()
+        student = await self.student(classroom_id, student_id)
+        return await self.assessments.report(student, assessment)
+
+    async def add_to_pool(self, classroom_id: str, student_id: str) -> PoolMember:
+        self.durability.check_usable()
+        student = await self.student(classroom_id, student_id)
+        return await self.assessments.add_to_pool(student)
+
+    def pool(self, classroom_id: str) -> list[PoolMember]:
+        """The classroom's elders, in the order they joined."""
+        self._classroom(classroom_id)
+        return self.pools.members(classroom_id)
 
     # -- curriculum ----------------------------------------------------------------------
 

@@ -25,10 +25,25 @@ from concurrent.futures import ThreadPoolExecutor
 import numpy as np
 
 from teacher_service.errors import DataLossError, StoreError, UnavailableError
-from teacher_service.models import ClassroomSpec, IssuedTask, StudentInfo, TeacherSpec
+from teacher_service.models import (
+    Assessment,
+    AssessmentPlan,
+    ClassroomSpec,
+    IssuedTask,
+    StudentInfo,
+    TeacherSpec,
+)
 from teacher_service.registry.limits import ANSWERS_KEPT, Limits
 from teacher_service.registry.student import Student, new_teacher
-from teacher_service.store import ISSUE, REPORT, Store, StudentRow
+from teacher_service.store import (
+    ASSESS,
+    ASSESSMENT_KINDS,
+    ISSUE,
+    REPORT,
+    EventRow,
+    Store,
+    StudentRow,
+)
 from teacher_service.teachers import decode_state
 from teacher_service.teachers.gmm_fit import Fitter
 
@@ -68,6 +83,8 @@ def restore(
         row.prior,
     )
     student.max_outstanding = limits.max_outstanding_tasks
+    if "assessments" in row.spec:
+        student.plan = AssessmentPlan.from_stored(row.spec["assessments"])
     after = 0
     snapshot = store.snapshot(row.key)
     if snapshot is not None:
@@ -77,6 +94,10 @@ def restore(
         except ValueError as error:
             raise StoreError(f"its snapshot at event {after} cannot be decoded: {error}") from None
         student.load_snapshot(after, state)
+        # The snapshot's teacher has applied these; the student's record needs them too.
+        for event in store.assessments(row.key, after):
+            assessment = _assessment(event)
+            student.assessments[assessment.kind] = assessment
     for event in store.events_after(row.key, after):
         if event.seq != student.seq + 1:
             raise StoreError(f"event log of student {row.student_id!r} has a gap at {event.seq}")
@@ -93,6 +114,8 @@ def restore(
                     f"{event.task_n}, which is not outstanding at event {event.seq}"
                 )
             student.apply_report(event.task_n, event.reward, event.next_n)
+        elif event.kind == ASSESS:
+            student.take_assessment(_assessment(event))
     # The retry caches and the recent episodes come from the log's latest events.
     last = store.last_reports(row.key, max(ANSWERS_KEPT, limits.recent_kept))
     for event in last[-ANSWERS_KEPT:]:
@@ -107,6 +130,13 @@ def restore(
         assert event.reward is not None
         student.recent.append((event.task, event.reward))
     return student
+
+
+def _assessment(event: EventRow) -> Assessment:
+    code = event.next_n or 0
+    if not 1 <= code <= len(ASSESSMENT_KINDS):
+        raise StoreError(f"assessment event {event.seq} has an unknown kind {code}")
+    return Assessment(ASSESSMENT_KINDS[code - 1], event.task_n, event.task)
 
 
 def _diverged(row: StudentRow, seq: int) -> StoreError:

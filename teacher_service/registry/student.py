@@ -16,6 +16,9 @@ from typing import Any
 import numpy as np
 
 from teacher_service.models import (
+    PRETEST,
+    Assessment,
+    AssessmentPlan,
     ClassroomSpec,
     CurriculumView,
     IssuedTask,
@@ -24,10 +27,17 @@ from teacher_service.models import (
 )
 from teacher_service.registry.dedup import Answers, Expired, Requests
 from teacher_service.registry.limits import Limits
+from teacher_service.registry.pool import choice_of, classroom_of
 from teacher_service.registry.validation import task_id
 from teacher_service.registry.watchers import Watchers
 from teacher_service.store import Op, Store
-from teacher_service.teachers import Teacher, make_teacher, teacher_hyperparameters
+from teacher_service.teachers import (
+    Teacher,
+    make_teacher,
+    needs_classroom,
+    teacher_hyperparameters,
+)
+from teacher_service.teachers.classroom_again import ClassroomAGAINTeacher
 from teacher_service.teachers.gmm_fit import Fitter
 
 __all__ = ["Student", "new_teacher"]
@@ -80,6 +90,12 @@ class Student:
         """Events logged since the latest snapshot, live and replayed alike."""
         self.teacher_version = teacher.curriculum_version()
         self.deleted = False
+        self.plan: AssessmentPlan | None = None
+        """Its assessments (classroom teaching); None: it takes none."""
+        self.assessments: dict[str, Assessment] = {}
+        """The assessments taken, by kind (each kind is taken once)."""
+        self.in_pool = False
+        """It is an elder of its classroom's pool (the registry's pools say so)."""
 
     # -- mutations; each returns the store operation it implies --------------------
 
@@ -148,6 +164,25 @@ class Student:
             self.version += 1
         return changed, Store.op_report(self.key, self.seq, n, task, reward, next_n)
 
+    def take_assessment(self, assessment: Assessment) -> tuple[bool, bool, Op]:
+        """Record an assessment (validated by the caller); (curriculum changed, restart
+        the learner). A classroom-again teacher's pre-test makes it choose its elder
+        (``receive_pretest``, which raises ValueError changing nothing)."""
+        restart = False
+        if assessment.kind == PRETEST and isinstance(self.teacher, ClassroomAGAINTeacher):
+            restart = self.teacher.receive_pretest(assessment.returns).restart_student
+        self.assessments[assessment.kind] = assessment
+        self._logged()
+        version = self.teacher.curriculum_version()
+        changed = version != self.teacher_version
+        if changed:
+            self.teacher_version = version
+            self.version += 1
+        op = Store.op_assess(
+            self.key, self.seq, assessment.kind, assessment.episode, assessment.returns
+        )
+        return changed, restart, op
+
     def snapshot_state(self) -> dict[str, Any]:
         """Everything a restart needs to continue from here (to :func:`encode_state`);
         counts as a snapshot at the current ``seq``."""
@@ -194,6 +229,8 @@ class Student:
             self.next_n,
             len(self.outstanding),
             self.prior_origin,
+            assessments=self.plan,
+            in_pool=self.in_pool,
         )
 
     def view(self, recent_limit: int, recent_kept: int) -> CurriculumView:
@@ -208,6 +245,7 @@ class Student:
             np.array([r for _, r in recent], dtype=np.float64),
             self.next_n,
             self.version,
+            choice_of(self.teacher),
         )
 
 
@@ -218,6 +256,8 @@ def new_teacher(
     fitter: Fitter | None = None,
 ) -> Teacher:
     """The teacher ``spec`` describes on ``classroom``'s task space (ValueError if bad)."""
+    # A classroom-again student's stored prior is the pool it was added with.
+    elders = classroom_of(prior) if needs_classroom(spec.algorithm) else None
     try:
         teacher = make_teacher(
             spec.algorithm,
@@ -225,7 +265,8 @@ def new_teacher(
             classroom.high,
             spec.seed,
             classroom.reward_range,
-            prior=prior,
+            prior=None if elders is not None else prior,
+            classroom=elders,
             **spec.hyperparameters,
         )
     except TypeError as error:  # e.g. a vector given for a number

@@ -13,7 +13,8 @@ from collections.abc import Sequence
 import numpy as np
 
 from teacher_service.errors import NotFoundError
-from teacher_service.models import ClassroomSpec, TeacherSpec
+from teacher_service.models import AssessmentPlan, ClassroomSpec, TeacherSpec
+from teacher_service.teachers.classroom import MAX_PRETEST_TASKS
 from teacher_service.teachers.task_space import RewardRange, TaskSpace
 
 __all__ = [
@@ -22,6 +23,7 @@ __all__ = [
     "check_same_task",
     "check_seed",
     "checked_classroom",
+    "checked_plan",
     "shown",
     "task_id",
     "task_number",
@@ -31,6 +33,7 @@ __all__ = [
 _ID = re.compile(r"[A-Za-z0-9._-]{1,128}")
 _TASK_ID = re.compile(r"t(\d{1,18})\.(\d{1,18})")
 _SHOWN_CHARS = 60
+_KIND = re.compile(r"[A-Za-z0-9._-]{0,64}")
 
 
 def shown(value: object) -> str:
@@ -120,3 +123,21 @@ def checked_classroom(spec: ClassroomSpec, max_dimensions: int) -> ClassroomSpec
         tuple(space.high.tolist()),
         (reward_range.low, reward_range.high),
     )
+
+
+def checked_plan(plan: AssessmentPlan, classroom: ClassroomSpec) -> AssessmentPlan:
+    """An assessment plan a student of ``classroom`` can take, or a ``ValueError``."""
+    if plan.pretest_grid < 1:
+        raise ValueError(f"the assessment plan needs pretest_grid >= 1, got {plan.pretest_grid}")
+    if plan.pretest_grid**classroom.dim > MAX_PRETEST_TASKS:
+        raise ValueError(
+            f"a pre-test grid of {plan.pretest_grid} points in {classroom.dim} dimensions "
+            f"has more than {MAX_PRETEST_TASKS} tasks"
+        )
+    if plan.pretrain_episodes < 0:
+        raise ValueError(f"pretrain_episodes must be >= 0, got {plan.pretrain_episodes}")
+    if not isinstance(plan.kind, str) or not _KIND.fullmatch(plan.kind):
+        raise ValueError(
+            f"a student's kind is 0 to 64 characters from A-Z a-z 0-9 . _ -, got {shown(plan.kind)}"
+        )
+    return plan

@@ -1,0 +1,213 @@
+"""Each classroom's pool of elders (Meta-ACL's AGAIN; docs/classroom-teaching.md).
+
+An elder is a student the classroom has trained, frozen as it was when it joined: the
+C_raw/R_raw of its ALP-GMM run (``export_prior()``), its pre-test profile and its final
+profile (:class:`~teacher_service.teachers.classroom.Elder`). A student joins when its
+final assessment arrives (if its plan says ``join_pool``) or when it is marked
+(``AddToPool``). The pool only grows, in the order students joined; it is stored in the
+``pool`` table in the same transaction as the event or request that made a student join.
+
+A classroom-again student takes the pool as it is when it is added (restricted to some
+kinds, and to elders whose pre-test was taken at its own ``pretrain_episodes``), and
+keeps that copy for its life: its teacher's state is tied to its classroom (a
+fingerprint), so a restart must rebuild it with the very same elders. The copy is
+stored as the student's prior (:data:`POOL_FORMAT`).
+
+On the registry's event loop only.
+"""
+
+from __future__ import annotations
+
+import logging
+from collections.abc import Sequence
+from typing import TYPE_CHECKING, Any
+
+from teacher_service.errors import FailedPreconditionError
+from teacher_service.models import FINAL, PRETEST, ClassroomChoice, Neighbour, PoolMember
+from teacher_service.store import Op, Store
+from teacher_service.teachers.classroom import Elder
+from teacher_service.teachers.classroom_again import ClassroomAGAINTeacher
+from teacher_service.teachers.prior import Prior
+from teacher_service.teachers.task_space import RewardRange
+
+if TYPE_CHECKING:
+    from teacher_service.registry.student import Student
+
+__all__ = ["POOL_FORMAT", "Pools", "choice_of", "classroom_of", "elder_of"]
+
+log = logging.getLogger("teacher_service")
+
+POOL_FORMAT = "classroom.pool"
+"""The stored prior of a classroom-again student: the elders it was added with."""
+
+
+def classroom_of(prior: dict[str, Any] | None) -> list[dict[str, Any]] | None:
+    """The elders of a stored classroom-again prior (:data:`POOL_FORMAT`), else None."""
+    if isinstance(prior, dict) and prior.get("format") == POOL_FORMAT:
+        return list(prior["elders"])
+    return None
+
+
+def _member(
+    student_id: str, kind: str, position: int, episodes: int, elder: dict[str, Any], scale: Any
+) -> PoolMember:
+    reward_range = RewardRange.from_pair(scale)
+    return PoolMember(
+        student_id,
+        kind,
+        position,
+        episodes,
+        elder,
+        sum(reward_range.normalise(float(r)) for r in elder["pretest"]),
+        sum(reward_range.normalise(float(r)) for r in elder["final"]),
+    )
+
+
+class Pools:
+    """Every classroom's pool, read from the store at start and kept in step with it."""
+
+    def __init__(
+        self,
+        rows: Sequence[tuple[str, int, str, str, int, Any]],
+        reward_ranges: dict[str, tuple[float, float]],
+    ) -> None:
+        self._pools: dict[str, list[PoolMember]] = {}
+        for cid, position, sid, kind, episodes, elder in rows:
+            if cid not in reward_ranges:
+                continue  # its classroom row is gone (cannot happen through the service)
+            members = self._pools.setdefault(cid, [])
+            if elder is None or position != len(members):
+                # Positions are written 0, 1, 2, ... and never change: a gap or an
+                # unreadable elder is damage; the pool keeps what precedes it.
+                log.error("the pool of classroom %r is damaged at position %d", cid, position)
+                continue
+            members.append(_member(sid, kind, position, episodes, elder, reward_ranges[cid]))
+
+    def members(self, classroom_id: str) -> list[PoolMember]:
+        return list(self._pools.get(classroom_id, ()))
+
+    def has(self, classroom_id: str, student_id: str) -> bool:
+        return any(m.student_id == student_id for m in self._pools.get(classroom_id, ()))
+
+    def forget(self, classroom_id: str) -> None:
+        self._pools.pop(classroom_id, None)
+
+    def join(self, student: Student, elder: Elder) -> tuple[PoolMember, Op]:
+        """Append ``student`` as an elder; the store operation to commit with it."""
+        cid = student.classroom.classroom_id
+        members = self._pools.setdefault(cid, [])
+        kind = student.plan.kind if student.plan is not None else ""
+        data = elder.to_dict()
+        member = _member(
+            student.student_id,
+            kind,
+            len(members),
+            student.teacher.episodes,
+            data,
+            student.classroom.reward_range,
+        )
+        members.append(member)
+        student.in_pool = True
+        op = Store.op_join_pool(
+            cid, member.position, member.student_id, kind, member.episodes, data
+        )
+        return member, op
+
+    def frozen_for(
+        self, classroom_id: str, kinds: Sequence[str], pretrain_episodes: int
+    ) -> dict[str, Any]:
+        """The stored prior of a new classroom-again student: the elders of ``kinds``
+        (every kind when empty) whose pre-test was taken at ``pretrain_episodes``."""
+        members = self.members(classroom_id)
+        if not members:
+            raise FailedPreconditionError(
+                f"the pool of classroom {classroom_id!r} is empty: train students with an "
+                "assessment plan that joins the pool (or mark them with AddToPool) first"
+            )
+        wanted = set(kinds)
+        of_kind = [m for m in members if not wanted or m.kind in wanted]
+        if not of_kind:
+            known = sorted({m.kind for m in members})
+            raise FailedPreconditionError(
+                f"the pool of classroom {classroom_id!r} has no elder of the kinds "
+                f"{sorted(wanted)}; its kinds are {known}"
+            )
+        comparable = [m for m in of_kind if m.pretest_episode == pretrain_episodes]
+        if not comparable:
+            episodes = sorted({m.pretest_episode for m in of_kind})
+            raise FailedPreconditionError(
+                f"no elder of classroom {classroom_id!r} took its pre-test at episode "
+                f"{pretrain_episodes} (this student's pretrain_episodes); theirs were at "
+                f"{episodes}: their profiles would not be comparable"
+            )
+        return {
+            "format": POOL_FORMAT,
+            "kinds": sorted(wanted),
+            "elders": [m.elder for m in comparable],
+        }
+
+
+def elder_of(student: Student) -> Elder:
+    """``student`` as an elder, or :class:`FailedPreconditionError` saying what it lacks."""
+    name = student.student_id
+    if student.in_pool:
+        raise FailedPreconditionError(f"student {name!r} is already in the pool")
+    if student.plan is None:
+        raise FailedPreconditionError(
+            f"student {name!r} takes no assessments (it was added without an assessment "
+            "plan), so it has no profiles to join the pool with"
+        )
+    missing = [kind for kind in (PRETEST, FINAL) if kind not in student.assessments]
+    if missing:
+        raise FailedPreconditionError(
+            f"student {name!r} cannot join the pool before its {' and '.join(missing)} assessment"
+        )
+    try:
+        exported = student.teacher.export_prior()
+    except ValueError as error:
+        raise FailedPreconditionError(f"student {name!r} cannot join the pool: {error}") from None
+    if not exported["gmms"]:
+        raise FailedPreconditionError(
+            f"student {name!r} cannot join the pool: its ALP-GMM has fitted no GMM yet "
+            f"({student.teacher.episodes} episodes), so it has no curriculum to teach"
+        )
+    return Elder(
+        name=name,
+        prior=Prior.from_dict(exported),
+        pretest=student.assessments[PRETEST].returns,
+        # The nominal pre-test episode: a new student's profile at its own
+        # pretrain_episodes is compared with this one (a late pre-test is still its).
+        pretest_episode=student.plan.pretrain_episodes,
+        final=student.assessments[FINAL].returns,
+    )
+
+
+def choice_of(teacher: object) -> ClassroomChoice | None:
+    """A classroom-again teacher's classroom and choice, for ``GetCurriculumState``."""
+    if not isinstance(teacher, ClassroomAGAINTeacher):
+        return None
+    report = teacher.classroom_report()
+    base = ClassroomChoice(
+        elders=tuple(report["elders"]),
+        excluded=dict(report["excluded"]),
+        k=teacher.k,
+        pretrain_episodes=teacher.pretrain_episodes,
+        pretest_due=teacher.pretest_due,
+    )
+    selection = teacher.selection
+    if selection is None or teacher.pretest_episode is None:
+        return base
+    neighbours = tuple(
+        Neighbour(teacher.classroom[i].name, float(d), float(s))
+        for i, d, s in zip(selection.neighbours, selection.distances, selection.scores, strict=True)
+    )
+    return ClassroomChoice(
+        elders=base.elders,
+        excluded=base.excluded,
+        k=base.k,
+        pretrain_episodes=base.pretrain_episodes,
+        pretest_due=False,
+        elder=selection.name,
+        pretest_episode=teacher.pretest_episode,
+        neighbours=neighbours,
+    )
