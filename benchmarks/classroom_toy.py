@@ -51,10 +51,8 @@ CONDITIONS = ("classroom-again", "control (other kinds)", "alp-gmm", "random")
 
 
 def profile(student: ToyStudent, tasks: np.ndarray) -> list[float]:
-    """Returns on the pre-test set without practice: each task's cell competence / 100
-    (the reference's pre-test vector is the competence grid)."""
-    top = student.config.max_competence
-    return [float(student.competence[student.cell_of(t)]) / top for t in tasks]
+    """Returns on the pre-test set without practice (:meth:`ToyStudent.profile`)."""
+    return student.profile(tasks)
 
 
 def train(

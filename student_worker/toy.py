@@ -177,6 +177,13 @@ class ToyStudent:
         competence = self.competence
         return any(competence[neighbour] >= threshold for neighbour in neighbours)
 
+    def profile(self, tasks: Sequence[Sequence[float]] | np.ndarray) -> list[float]:
+        """Returns on ``tasks`` without practising them: each task's cell competence /
+        max_competence, noise-free (the reference's pre-test vector is the competence
+        grid, Meta-ACL's knowledge-component profile)."""
+        top = self.config.max_competence
+        return [float(self.competence[self.cell_of(task)]) / top for task in tasks]
+
     def score(self) -> float:
         """% of cells mastered (competence above the mastery threshold)."""
         mastered = self.competence > self.config.mastery_threshold
