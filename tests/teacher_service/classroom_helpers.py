@@ -36,6 +36,17 @@ def drive(client: Any, room: str, student_id: str, learner: ToyStudent, episodes
     return tasks
 
 
+def follow(twin: Any, twin_learner: ToyStudent, tasks: list) -> None:
+    """Check that the service issued ``tasks`` (one :func:`drive`) as the library teacher
+    ``twin`` proposes them, training ``twin_learner`` alike. :func:`drive` leaves its last
+    task issued and never run (its stream ends there): the twin draws it too."""
+    for task in tasks:
+        expected = twin.sample_task()
+        np.testing.assert_array_equal(task, expected)
+        twin.update(expected, twin_learner.episode(expected))
+    twin.sample_task()
+
+
 def elder_plan(kind: int) -> AssessmentPlan:
     return AssessmentPlan(CELLS, PRETRAIN, join_pool=True, kind=f"r{kind}")
 

@@ -7,7 +7,6 @@ from collections.abc import Iterator
 from typing import Any
 
 import grpc
-import numpy as np
 import pytest
 
 from teacher_service.api import teacher_pb2 as pb
@@ -25,6 +24,7 @@ from tests.teacher_service.classroom_helpers import (
     build_pool,
     drive,
     elders_of,
+    follow,
     local_twin,
     toy,
     train_elder,
@@ -67,10 +67,7 @@ def test_the_service_chooses_the_elder_at_the_pretest_as_the_library_does(
     twin = local_twin(elders_of(client, "room", names), seed=5)
     learner, twin_learner = toy(2, seed=7), toy(2, seed=7)
     tasks = drive(client, "room", "new-r2", learner, PRETRAIN)
-    for task in tasks:
-        expected = twin.sample_task()
-        np.testing.assert_array_equal(task, expected)
-        twin.update(expected, twin_learner.episode(expected))
+    follow(twin, twin_learner, tasks)
     before = client.curriculum("room", "new-r2").classroom_choice
     assert before is not None and before.pretest_due and before.elder == ""
     assert before.elders == tuple(names) and before.k == 2
@@ -92,10 +89,7 @@ def test_the_service_chooses_the_elder_at_the_pretest_as_the_library_does(
     assert state.state.extra["phase"] == 1.0
     # After the switch, the service's tasks are still the library teacher's, one by one.
     tasks = drive(client, "room", "new-r2", learner, 60)
-    for task in tasks:
-        expected = twin.sample_task()
-        np.testing.assert_array_equal(task, expected)
-        twin.update(expected, twin_learner.episode(expected))
+    follow(twin, twin_learner, tasks)
     # A retry of the pre-test is acknowledged with the same choice and applied once.
     again = client.report_assessment("room", "new-r2", "pretest", PRETRAIN, pretest)
     assert again.duplicate and again.choice is not None
