@@ -4,6 +4,10 @@ classroom status                      # every classroom, its students and episod
 classroom status walker               # the students of one classroom
 classroom status walker s0            # one student's curriculum (mixture, ALP, IN index)
 classroom status walker --plot c.png  # the Gaussians over the task space, per student
+
+With a CLASSROOM, classroom teaching is shown too: the classroom's pool of elders (kind,
+pre-test and final scores, prior size) and, for each classroom-again student, the elder it
+chose at its pre-test with the neighbours' distances and scores.
 """
 
 from __future__ import annotations
@@ -74,6 +78,12 @@ def _run(args: argparse.Namespace) -> int:
                 else [s.student_id for s in classroom.students if not s.unavailable]
             )
             views = {sid: client.curriculum(args.classroom, sid, recent=args.recent) for sid in ids}
+            report["pool"] = [_member(m) for m in client.pool(args.classroom)]
+            report["choices"] = {
+                sid: _choice(v.classroom_choice)
+                for sid, v in views.items()
+                if v.classroom_choice is not None
+            }
             if args.student:
                 report["curriculum"] = _curriculum(views[args.student])
             if args.plot:
@@ -106,6 +116,64 @@ def _classroom(info: Any) -> dict[str, Any]:
             for s in info.students
         ],
     }
+
+
+def _member(member: Any) -> dict[str, Any]:
+    return {
+        "position": member.position,
+        "student": member.student_id,
+        "kind": member.kind,
+        "pretest_episode": member.pretest_episode,
+        "pretest_score": member.pretest_score,
+        "final_score": member.final_score,
+        "episodes": member.episodes,
+        "prior_gmms": member.prior_gmms,
+    }
+
+
+def _choice(choice: Any) -> dict[str, Any]:
+    return {
+        "elders": list(choice.elders),
+        "excluded": dict(choice.excluded),
+        "k": choice.k,
+        "pretrain_episodes": choice.pretrain_episodes,
+        "pretest_due": choice.pretest_due,
+        "elder": choice.elder,
+        "pretest_episode": choice.pretest_episode,
+        "neighbours": [
+            {"elder": n.elder, "distance": n.distance, "score": n.score} for n in choice.neighbours
+        ],
+    }
+
+
+def _print_classroom_teaching(report: dict[str, Any]) -> None:
+    pool = report.get("pool")
+    if pool:
+        print(f"pool: {len(pool)} elders")
+        print(
+            f"  {'#':>3} {'elder':<20} {'kind':<10} {'pre-test at':>11} {'pre-test':>9} "
+            f"{'final':>9} {'episodes':>9} {'GMMs':>5}"
+        )
+        for m in pool:
+            print(
+                f"  {m['position']:>3} {m['student']:<20} {m['kind'] or '-':<10} "
+                f"{m['pretest_episode']:>11} {m['pretest_score']:>9.2f} {m['final_score']:>9.2f} "
+                f"{m['episodes']:>9} {m['prior_gmms']:>5}"
+            )
+    elif pool is not None:
+        print("pool: empty")
+    for sid, c in report.get("choices", {}).items():
+        among = f"among {len(c['elders'])} elders, k = {c['k']}"
+        if not c["elder"]:
+            when = "due now" if c["pretest_due"] else f"after {c['pretrain_episodes']} episodes"
+            print(f"  {sid}: no elder chosen yet ({among}); pre-test {when}")
+            continue
+        nearest = "; ".join(
+            f"{n['elder']} d={n['distance']:.3f} score={n['score']:.2f}" for n in c["neighbours"]
+        )
+        print(f"  {sid}: chose {c['elder']} at episode {c['pretest_episode']} ({among}): {nearest}")
+        for name, reason in c["excluded"].items():
+            print(f"    set aside {name}: {reason}")
 
 
 def _curriculum(view: Any) -> dict[str, Any]:
@@ -170,6 +238,7 @@ def _print(report: dict[str, Any]) -> None:
                 f"  {s['student']:<20} {s['algorithm']:<10} {s['seed']:>6} {s['episodes']:>9} "
                 f"{s['tasks_issued']:>9} {s['outstanding_tasks']:>5}  {s['prior'] or '-'}"
             )
+    _print_classroom_teaching(report)
     curriculum = report.get("curriculum")
     if curriculum:
         in_part = (

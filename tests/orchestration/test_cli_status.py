@@ -68,3 +68,47 @@ def test_usage_errors(address: str, capsys: pytest.CaptureFixture) -> None:
 def test_serve_binds_loopback_by_default() -> None:
     args = build_parser().parse_args(["serve"])
     assert args.address.startswith("127.0.0.1:") and args.sync == "normal"
+
+
+def test_shows_the_pool_and_each_classroom_students_choice(
+    capsys: pytest.CaptureFixture,
+) -> None:
+    from tests.teacher_service.classroom_helpers import (
+        HIGH,
+        LOW,
+        NEW_STUDENT,
+        PRETRAIN,
+        REWARDS,
+        build_pool,
+        drive,
+        toy,
+    )
+
+    with running_service() as (_, client):
+        client.create_classroom("toys", LOW, HIGH, reward_range=REWARDS)
+        names = build_pool(client, "toys")
+        for sid in ("waiting", "chosen"):
+            client.add_student(
+                "toys", sid, "classroom-again", seed=3, hyperparameters=NEW_STUDENT, from_pool=()
+            )
+        learner = toy(2)
+        drive(client, "toys", "chosen", learner, PRETRAIN)
+        tasks = client.assessment_plan("toys", "chosen").tasks
+        ack = client.report_assessment(
+            "toys", "chosen", "pretest", PRETRAIN, learner.profile(tasks)
+        )
+        assert ack.choice is not None
+        assert main(["status", "--address", client.address, "toys", "--json"]) == 0
+        report = json.loads(capsys.readouterr().out)
+        assert [m["student"] for m in report["pool"]] == names
+        assert [m["kind"] for m in report["pool"]] == ["r0", "r0", "r2", "r2"]
+        assert report["choices"]["chosen"]["elder"] == ack.choice.elder
+        assert [n["elder"] for n in report["choices"]["chosen"]["neighbours"]] == [
+            n.elder for n in ack.choice.neighbours
+        ]
+        assert report["choices"]["waiting"]["elder"] == ""
+        assert main(["status", "--address", client.address, "toys"]) == 0
+        out = capsys.readouterr().out
+        assert "pool: 4 elders" in out and "elder-r2-1" in out
+        assert f"chosen: chose {ack.choice.elder} at episode {PRETRAIN}" in out
+        assert "waiting: no elder chosen yet (among 4 elders, k = 2)" in out
