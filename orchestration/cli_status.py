@@ -227,7 +227,7 @@ def _print(report: dict[str, Any]) -> None:
         )
         print(f"classroom {c['classroom']}: {box}; rewards {c['reward_range']}")
         print(
-            f"  {'student':<20} {'algorithm':<10} {'seed':>6} {'episodes':>9} {'issued':>9} "
+            f"  {'student':<20} {'algorithm':<16} {'seed':>6} {'episodes':>9} {'issued':>9} "
             f"{'open':>5}  prior"
         )
         for s in c["students"]:
@@ -235,7 +235,7 @@ def _print(report: dict[str, Any]) -> None:
                 print(f"  {s['student']:<20} unavailable: {s['unavailable']}")
                 continue
             print(
-                f"  {s['student']:<20} {s['algorithm']:<10} {s['seed']:>6} {s['episodes']:>9} "
+                f"  {s['student']:<20} {s['algorithm']:<16} {s['seed']:>6} {s['episodes']:>9} "
                 f"{s['tasks_issued']:>9} {s['outstanding_tasks']:>5}  {s['prior'] or '-'}"
             )
     _print_classroom_teaching(report)
