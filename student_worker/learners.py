@@ -68,6 +68,10 @@ class Learner(Protocol):
         """``{"score": % of the test set mastered, ...}``."""
         ...
 
+    def assess(self, tasks: np.ndarray) -> list[float]:
+        """Returns on ``tasks`` (an assessment's pre-test set), without training on them."""
+        ...
+
     def save(self, path: Path) -> None:
         """Write an exact-resume checkpoint into the (existing, empty) directory ``path``."""
         ...
@@ -126,6 +130,9 @@ class ToyLearner:
 
     def evaluate(self) -> dict[str, float]:
         return {"score": self.student.score()}
+
+    def assess(self, tasks: np.ndarray) -> list[float]:
+        return self.student.profile(tasks)
 
     def oracle_corners(self) -> tuple[np.ndarray, np.ndarray]:
         return self.student.oracle_corners()
@@ -212,14 +219,23 @@ class WalkerLearner:
     def evaluate(self) -> dict[str, float]:
         from student_worker.test_sets import evaluate, load_test_set
 
-        def policy(obs: np.ndarray) -> np.ndarray:
-            return self.agent.act(obs, deterministic=True)
-
         tasks = load_test_set(self.spec.test_set)
         if self.spec.test_tasks:
             tasks = tasks[: self.spec.test_tasks]
-        result = evaluate(policy, self.eval_env, tasks, seed=self.spec.seed)
+        result = evaluate(self._policy, self.eval_env, tasks, seed=self.spec.seed)
         return {"score": result.percent_mastered, "mean_return": float(np.mean(result.returns))}
+
+    def assess(self, tasks: np.ndarray) -> list[float]:
+        """One deterministic episode per task (the reference's pre-test: 225 test episodes
+        on a 15 x 15 grid, returns then normalised by the service)."""
+        from student_worker.test_sets import evaluate
+
+        result = evaluate(self._policy, self.eval_env, np.asarray(tasks), seed=self.spec.seed)
+        return [float(r) for r in result.returns]
+
+    def _policy(self, obs: np.ndarray) -> np.ndarray:
+        """The deterministic policy that evaluations and assessments run."""
+        return self.agent.act(obs, deterministic=True)
 
     def save(self, path: Path) -> None:
         from student_worker.sac.checkpoint import save_agent

@@ -8,6 +8,8 @@ orchestrator, the report and the figures only read them, usually while the run i
     progress.json        the latest {episodes, used, score}, for the live display only
     episodes.jsonl       the write-ahead episode journal {n, task_id, task, reward, steps}
     metrics.jsonl        one row per evaluation {episodes, used, time, score, ...}
+    assessments.jsonl    classroom teaching: one row per assessment sent {kind, episode,
+                         returns, elder, neighbours} (the elder: a classroom-again pre-test)
     checkpoint/          the learner + state.json (resume point, :mod:`.run_state`)
     half/, prior.json    first runs only: the K/2 learner and the exported prior
     tb/                  TensorBoard event files of the evaluations
@@ -81,6 +83,10 @@ class RunFolder:
         return self.path / "metrics.jsonl"
 
     @property
+    def assessments(self) -> Path:
+        return self.path / "assessments.jsonl"
+
+    @property
     def checkpoint(self) -> Path:
         return self.path / "checkpoint"
 
@@ -109,6 +115,10 @@ class RunFolder:
     def read_metrics(self) -> list[dict[str, Any]]:
         """The evaluations (complete rows)."""
         return jsonl_rows(self.metrics)
+
+    def read_assessments(self) -> list[dict[str, Any]]:
+        """The assessments sent (complete rows; classroom teaching)."""
+        return jsonl_rows(self.assessments)
 
     def read_state(self) -> RunState | None:
         """The last checkpoint's run state (or the ``.old`` copy a crash mid-commit left

@@ -91,6 +91,10 @@ class WorkerConfig:
     """Also write the evaluation scalars as TensorBoard event files under ``tb/``."""
     extra: dict[str, Any] = field(default_factory=dict)
     """Free-form labels copied into ``worker.json`` (condition, seed id)."""
+    assessments: bool = False
+    """Classroom teaching: take the student's assessments (its plan in the teacher
+    service): the pre-test once pre-training is over, the final one when the run's whole
+    budget is spent (see :class:`_Assessments`)."""
 
 
 @dataclass(frozen=True)
@@ -262,6 +266,7 @@ class _Loop:
         self.scalars: Any = None
         if config.tensorboard:
             self.scalars = _open_scalars(folder, state, attempt)
+        self.assessments = _Assessments(self) if config.assessments else None
 
     def _retrying(self, call: Any) -> Any:
         """``call()``, retried while the teacher service is unavailable (the project's one
@@ -322,6 +327,8 @@ class _Loop:
 
     def _after_episode(self) -> None:
         state, cfg = self.state, self.cfg
+        if self.assessments is not None:
+            self.assessments.after_episode(state.episodes)
         now = time.monotonic()
         if now - self._progress_at >= PROGRESS_EVERY_S:
             self._progress_at = now
@@ -371,11 +378,74 @@ class _Loop:
         state = self.state
         if state.used >= stop_at and state.last_eval_used != state.used:
             self._evaluate()  # every stage ends with a score at its stop point
+        if self.assessments is not None and state.used >= self.cfg.budget:
+            self.assessments.final(state.episodes)
         self.worker.checkpoint(self.learner, state)
         self.journal.close()
         self.metrics.close()
         if self.scalars is not None:
             self.scalars.close()
+
+
+class _Assessments:
+    """A classroom student's assessments (Meta-ACL's AGAIN; docs/classroom-teaching.md).
+
+    The pre-test goes out once the teacher has applied ``pretrain_episodes`` episodes
+    (right after that report was acknowledged), the final assessment when the run's
+    budget is spent; each is the learner's returns on the plan's pre-test tasks. A kind
+    the service already holds is never sent again: a resumed run replays its journal
+    past the pre-test, and a SAC learner re-collecting episodes would answer other
+    returns (which the service refuses). Each one sent is appended to
+    ``assessments.jsonl`` with the elder the service chose (a classroom-again pre-test).
+    """
+
+    def __init__(self, loop: _Loop) -> None:
+        self.loop = loop
+        cfg = loop.cfg
+        plan = loop._retrying(lambda: loop.client.assessment_plan(cfg.classroom_id, cfg.student_id))
+        self.tasks = plan.tasks
+        self.pretrain_episodes = plan.pretrain_episodes
+        self.taken = {a.kind for a in plan.taken}
+
+    def after_episode(self, episodes: int) -> None:
+        if "pretest" not in self.taken and episodes >= self.pretrain_episodes:
+            self._send("pretest", episodes)
+
+    def final(self, episodes: int) -> None:
+        if "final" not in self.taken:
+            self._send("final", episodes)
+
+    def _send(self, kind: str, episodes: int) -> None:
+        loop, cfg = self.loop, self.loop.cfg
+        returns = loop.learner.assess(self.tasks)
+        ack = loop._retrying(
+            lambda: loop.client.report_assessment(
+                cfg.classroom_id, cfg.student_id, kind, episodes, returns
+            )
+        )
+        self.taken.add(kind)
+        if ack.restart_student:
+            # The teacher's restart_after_pretest (off by default): re-initialising the
+            # learner would break the exact replay of the journal after a crash.
+            print(
+                f"{cfg.student_id}: the teacher asks to restart the learner after the "
+                "pre-test; this worker keeps training it (not supported)",
+                file=sys.stderr,
+            )
+        choice = ack.choice
+        row = {
+            "kind": kind,
+            "episode": episodes,
+            "returns": returns,
+            "elder": None if choice is None else choice.elder,
+            "neighbours": []
+            if choice is None
+            else [[n.elder, n.distance, n.score] for n in choice.neighbours],
+            "joined_pool": ack.joined_pool,
+            "pool_refusal": ack.pool_refusal,
+        }
+        with loop.worker.folder.assessments.open("a") as f:
+            f.write(json.dumps(row) + "\n")
 
 
 def _open_scalars(folder: RunFolder, state: RunState, attempt: int) -> Any:
