@@ -29,6 +29,8 @@ from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 
+from orchestration.classroom_report import classroom_lines
+from orchestration.classroom_study import learner_of_kind
 from orchestration.folder_report import load_folder
 from orchestration.graph import Run, RunGraph, Stage, build_run_graph
 from orchestration.layout import ExperimentFolder
@@ -169,6 +171,8 @@ def _teacher_hyperparameters(spec: ExperimentSpec, run: Run) -> dict[str, Any]:
     values: dict[str, Any] = dict(spec.teacher_hyperparameters.get(algorithm, {}))
     if algorithm == FIRST_RUN:
         values.setdefault("rho", spec.first_run_rho)
+    if run.condition.is_classroom and spec.classroom is not None:
+        values.update(spec.classroom.teacher_hyperparameters())
     oracle_defaults = student_kind(spec.student).oracle_hyperparameters
     if algorithm == "oracle" and oracle_defaults is not None:
         # E.g. the toy's easy and hard corners, which depend on its per-seed grid layout.
@@ -181,11 +185,20 @@ def _ensure_student(
     teacher: _Teacher, spec: ExperimentSpec, run: Run, out: ExperimentFolder
 ) -> None:
     from teacher_service.errors import AlreadyExistsError
+    from teacher_service.models import AssessmentPlan
 
     prior = None
     if run.prior_from is not None:
         # The client takes the prior as the dict export_prior returns (Prior.to_dict).
         prior = out.run(run.prior_from).read_prior().to_dict()
+    study, plan, from_pool = spec.classroom, None, None
+    if study is not None and (run.elder or run.condition.is_classroom):
+        # Elders join the pool with their final assessment; a classroom-again student's
+        # plan follows its hyperparameters (the service fills them in).
+        grid, pretrain = (study.pretest_grid, study.pretrain_episodes) if run.elder else (0, 0)
+        plan = AssessmentPlan(grid, pretrain, join_pool=run.elder, kind=run.kind)
+    if study is not None and run.condition.is_classroom:
+        from_pool = study.pool_kinds(run.kind, run.condition.mismatched)
     try:
         teacher.client.add_student(
             _classroom_id(spec),
@@ -194,6 +207,8 @@ def _ensure_student(
             seed=run.teacher_seed,
             hyperparameters=_teacher_hyperparameters(spec, run),
             prior=prior,
+            from_pool=from_pool,
+            assessments=plan,
         )
     except AlreadyExistsError:
         info = teacher.client.get_student(_classroom_id(spec), run.run_id)
@@ -213,7 +228,7 @@ def _threads(spec: ExperimentSpec) -> int:
 
 
 def _learner_spec(spec: ExperimentSpec, run: Run) -> LearnerSpec:
-    return LearnerSpec(
+    base = LearnerSpec(
         student=spec.student,
         seed=run.learner_seed,
         toy=spec.toy,
@@ -223,6 +238,7 @@ def _learner_spec(spec: ExperimentSpec, run: Run) -> LearnerSpec:
         num_threads=_threads(spec),
         pretrained=spec.pretrained,
     )
+    return learner_of_kind(base, run.kind) if run.kind else base
 
 
 def _worker_config(
@@ -231,7 +247,8 @@ def _worker_config(
     out = ExperimentFolder(options.out)
     threads = _threads(spec)
     learner = _learner_spec(spec, run)
-    milestone = spec.half if run.condition.algorithm == FIRST_RUN else None
+    first_run = run.condition.algorithm == FIRST_RUN and spec.classroom is None
+    milestone = spec.half if first_run else None
     return WorkerConfig(
         run_dir=str(out.run(run.run_id).path),
         teacher_address=address,
@@ -246,7 +263,8 @@ def _worker_config(
         num_threads=threads,
         teacher_token=options.teacher_token,
         reconnect_timeout_s=options.reconnect_timeout_s,
-        extra={"condition": run.condition.label, "seed_id": run.seed_id},
+        extra={"condition": run.condition.label, "seed_id": run.seed_id, "kind": run.kind},
+        assessments=run.elder or run.condition.is_classroom,
     )
 
 
@@ -265,6 +283,8 @@ def _write_run_json(out: ExperimentFolder, run: Run) -> None:
                     "learner_seed": run.learner_seed,
                     "prior_from": run.prior_from,
                     "init_from": run.init_from,
+                    "kind": run.kind,
+                    "elder": run.elder,
                 },
                 indent=1,
             )
@@ -423,9 +443,13 @@ def _drive(
     makespan = time.monotonic() - start
     progress.close(snapshot())
     summary = summarise(spec, graph, out)
-    table = format_report_table(build_table([load_folder(out.path)]))  # Table 1, as reported
+    folder = load_folder(out.path)
+    table = format_report_table(build_table([folder]))  # Table 1, as reported
     out.results_json.write_text(json.dumps(summary, indent=1))
-    out.results_md.write_text(f"# {spec.name}\n\n{table}\n")
+    classroom = "\n".join(classroom_lines(folder))
+    out.results_md.write_text(
+        f"# {spec.name}\n\n{table}\n" + (f"\n{classroom}\n" if classroom else "")
+    )
     return ExperimentOutcome(
         done=sorted(scheduler.done),
         failed=dict(scheduler.failed),

@@ -18,7 +18,7 @@ from matplotlib.figure import Figure
 from orchestration.drawing import CurriculumPanel, save_curricula
 from orchestration.folder_report import FolderReport
 from orchestration.graph import Run
-from orchestration.spec import CONDITION_ORDER, FIRST_RUN, Condition
+from orchestration.spec import FIRST_RUN, SEED_ORDER, Condition
 from orchestration.statistics import sem
 from student_worker.kinds import student_kind
 from teacher_service.teachers import teacher_hyperparameters
@@ -55,7 +55,7 @@ def _runs_by_key(report: FolderReport) -> dict[tuple[str, int], Run]:
 
 def _colour(condition: Condition) -> tuple[float, float, float, float]:
     colours = matplotlib.colormaps["tab20"]
-    index = CONDITION_ORDER.index(condition)
+    index = SEED_ORDER.index(condition)  # the paper's conditions keep their colours
     return tuple(colours(index % 20))  # type: ignore[return-value]
 
 

@@ -16,6 +16,11 @@ where it stands to a stop point. Per seed:
 So the critical path of a seed is ``first`` (K/2) then one second run (K/2): K, the
 same length as a baseline. All seeding is derived here, once, from the experiment's one
 root seed.
+
+A classroom study (:mod:`orchestration.classroom_study`) has another graph: the elders
+(``elder.<kind>.eNN``, stage ``elder``, K each), then per seed a new student of a random
+kind under each condition; its classroom-again stages (``classroom``) wait for every
+elder, the baselines do not.
 """
 
 from __future__ import annotations
@@ -24,12 +29,17 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from orchestration.spec import CONDITION_ORDER, FIRST_RUN, Condition, ExperimentSpec
+from orchestration.spec import FIRST_RUN, SEED_ORDER, Condition, ExperimentSpec
 from student_worker.kinds import student_kind
 
 __all__ = ["Run", "RunGraph", "Stage", "build_run_graph", "seed_sequence"]
 
 FIRST, REST, SECOND, BASELINE = "first", "rest", "second", "baseline"
+ELDER, CLASSROOM = "elder", "classroom"
+ELDER_SEEDS = 10**9
+"""Spawn key of the elders' seed sequences (seed ids stay below it)."""
+KIND_CHILD = 10**6
+"""Child of a seed's sequence that draws its new student's kind (a classroom study)."""
 
 
 @dataclass(frozen=True)
@@ -50,7 +60,12 @@ class Run:
     init_from: str | None = None
     """Fine-tune: the first run whose K/2 learner checkpoint this run starts from."""
     reported: bool = True
-    """False for a first run whose ALP-GMM condition is not in the experiment (stops at K/2)."""
+    """False for a first run whose ALP-GMM condition is not in the experiment (stops at
+    K/2), and for a classroom study's elders."""
+    kind: str = ""
+    """A classroom study: the student's kind (the toy's rotation, the walker's body)."""
+    elder: bool = False
+    """A classroom study's elder: it takes the assessments and joins the pool."""
 
 
 @dataclass(frozen=True)
@@ -60,7 +75,8 @@ class Stage:
     key: str
     run_id: str
     kind: str
-    """``"first"``, ``"rest"``, ``"second"`` or ``"baseline"``."""
+    """``"first"``, ``"rest"``, ``"second"``, ``"baseline"``; a classroom study's
+    ``"elder"`` and ``"classroom"``."""
     stop_at: int
     """Budget count at which the stage ends (K/2 for ``first``)."""
     cost: int
@@ -90,6 +106,8 @@ def _int_seed(seq: np.random.SeedSequence) -> int:
 
 def build_run_graph(spec: ExperimentSpec) -> RunGraph:
     """Every run and stage of the experiment, in a stable order."""
+    if spec.classroom is not None:
+        return _classroom_graph(spec)
     runs: dict[str, Run] = {}
     stages: dict[str, Stage] = {}
     half, budget = spec.half, spec.budget
@@ -100,7 +118,7 @@ def build_run_graph(spec: ExperimentSpec) -> RunGraph:
         # faces the same grid); child 1 + i belongs to condition i of Table 1, whether or
         # not the experiment runs it, so adding a condition never changes the others.
         student_seq, *condition_seqs = seed_sequence(spec.root_seed, seed_id).spawn(
-            1 + len(CONDITION_ORDER)
+            1 + len(SEED_ORDER)
         )
         student_seed = _int_seed(student_seq)
 
@@ -112,7 +130,7 @@ def build_run_graph(spec: ExperimentSpec) -> RunGraph:
             seqs: list[np.random.SeedSequence] = condition_seqs,
             student_seed: int = student_seed,
         ) -> Run:
-            teacher_seq, learner_seq = seqs[CONDITION_ORDER.index(condition)].spawn(2)
+            teacher_seq, learner_seq = seqs[SEED_ORDER.index(condition)].spawn(2)
             learner_seed = student_seed if shares_learner_seed else _int_seed(learner_seq)
             second = condition.is_second_run
             first_id = f"{FIRST_RUN}.s{seed_id:02d}"
@@ -150,4 +168,59 @@ def build_run_graph(spec: ExperimentSpec) -> RunGraph:
                 key = f"{run.run_id}:{BASELINE}"
                 stages[key] = Stage(key, run.run_id, BASELINE, budget, budget)
             runs[run.run_id] = run
+    return RunGraph(runs, stages)
+
+
+def _classroom_graph(spec: ExperimentSpec) -> RunGraph:
+    """The classroom study's elders, then its new students (module docstring)."""
+    study = spec.classroom
+    assert study is not None
+    runs: dict[str, Run] = {}
+    stages: dict[str, Stage] = {}
+    budget = spec.budget
+    elders: list[str] = []
+    elder_condition = Condition(FIRST_RUN)
+    for k, kind in enumerate(study.kinds):
+        for j in range(study.elders_per_kind):
+            seq = np.random.SeedSequence(spec.root_seed, spawn_key=(ELDER_SEEDS, k, j))
+            teacher_seq, learner_seq = seq.spawn(2)
+            run = Run(
+                run_id=f"elder.{kind}.e{j:02d}",
+                seed_id=-1 - len(elders),  # not a seed of the table: never shown as one
+                condition=elder_condition,
+                budget=budget,
+                teacher_seed=_int_seed(teacher_seq),
+                learner_seed=_int_seed(learner_seq),
+                reported=False,
+                kind=kind,
+                elder=True,
+            )
+            runs[run.run_id] = run
+            key = f"{run.run_id}:{ELDER}"
+            stages[key] = Stage(key, run.run_id, ELDER, budget, budget)
+            elders.append(key)
+    shares_learner_seed = student_kind(spec.student).shares_learner_seed
+    drawn = study.drawn_kinds
+    for seed_id in spec.seeds:
+        root = seed_sequence(spec.root_seed, seed_id)
+        student_seq, *condition_seqs = root.spawn(1 + len(SEED_ORDER))
+        kind_seq = np.random.SeedSequence(spec.root_seed, spawn_key=(seed_id, KIND_CHILD))
+        kind = drawn[int(np.random.default_rng(kind_seq).integers(len(drawn)))]
+        for condition in spec.ordered_conditions():
+            teacher_seq, learner_seq = condition_seqs[SEED_ORDER.index(condition)].spawn(2)
+            shared = _int_seed(student_seq)
+            run = Run(
+                run_id=f"{condition.slug}.s{seed_id:02d}",
+                seed_id=seed_id,
+                condition=condition,
+                budget=budget,
+                teacher_seed=_int_seed(teacher_seq),
+                learner_seed=shared if shares_learner_seed else _int_seed(learner_seq),
+                kind=kind,
+            )
+            runs[run.run_id] = run
+            stage_kind = CLASSROOM if condition.is_classroom else BASELINE
+            after = tuple(elders) if condition.is_classroom else ()
+            key = f"{run.run_id}:{stage_kind}"
+            stages[key] = Stage(key, run.run_id, stage_kind, budget, budget, after)
     return RunGraph(runs, stages)

@@ -14,6 +14,7 @@ from dataclasses import dataclass
 from pathlib import Path
 
 from orchestration import figures
+from orchestration.classroom_report import classroom_lines
 from orchestration.folder_report import FolderReport, load_folder
 from orchestration.spec import CONDITION_ORDER
 from orchestration.table import FORMATS, Table, build_table, format_report_table
@@ -131,7 +132,9 @@ def write_report(
             f"![final performance]({_link(box, home)})\n",
         ]
         picked = figures.pick_seed(report, seed)
-        if picked is None:
+        if report.spec.classroom is not None:
+            pass  # no first run: the classroom section says what the elders taught
+        elif picked is None:
             part.append(
                 "No first run (ALP-GMM) has finished: no curriculum to draw."
                 if seed is None
@@ -150,6 +153,7 @@ def write_report(
         f"# Report: {title}\n",
         "## Table 1\n",
         format_report_table(table, "md") + "\n",
+        *["\n".join(classroom_lines(r)) + "\n" for r in reports if r.spec.classroom],
         "## Runs\n",
         "\n".join(_missing_text(reports)) + "\n",
         "## Figures\n",

@@ -13,6 +13,10 @@ folder always says exactly what produced it.
     seeds = 30                      # a count (seeds 0..29) or a list of seed ids
     budget = 20000                  # K: env steps (episodes for the toy student)
     eval_every = 1000
+
+With a ``[classroom]`` table the experiment is the classroom-teaching study instead
+(:mod:`orchestration.classroom_study`): conditions ``classroom-again``,
+``classroom-again mismatched`` and the baselines.
 """
 
 from __future__ import annotations
@@ -25,6 +29,7 @@ from typing import Any
 
 import tomli_w
 
+from orchestration.classroom_study import ClassroomStudy, check_kinds, study_from_dict
 from student_worker.data import DEFAULT_TEST_SET, TEST_SET_NAMES
 from student_worker.kinds import STUDENT_KINDS, student_kind
 from student_worker.toy import ToyStudentConfig
@@ -32,9 +37,11 @@ from teacher_service.teachers import TEACHER_NAMES, needs_classroom, teacher_hyp
 
 __all__ = [
     "BASELINES",
+    "CLASSROOM_CONDITIONS",
     "CONDITION_ORDER",
     "FIRST_RUN",
     "SECOND_RUNS",
+    "SEED_ORDER",
     "STUDENTS",
     "Condition",
     "ExperimentSpec",
@@ -50,6 +57,7 @@ FIRST_RUN = "alp-gmm"
 SECOND_RUNS = ("in-p", "in-t", "in-r", "again-p", "again-t", "again-r")
 BASELINES = ("random", "oracle")
 FINE_TUNE = "fine-tune"
+MISMATCHED = "mismatched"
 _FINE_TUNE_FORMS = re.compile(r"^\s*([a-z-]+?)\s*(?:\(\s*fine-tune\s*\)|[ +:/]\s*fine-tune)\s*$")
 _NAME = re.compile(r"[A-Za-z0-9._-]{1,64}")  # always fullmatch: "$" matches before "\n"
 
@@ -62,28 +70,48 @@ class Condition:
     """A teacher name of :data:`teacher_service.teachers.TEACHER_NAMES`."""
     fine_tune: bool = False
     """Second runs only: start from the first run's K/2 learner instead of a fresh one."""
+    mismatched: bool = False
+    """Classroom teachers only: the control whose classroom holds only the elders of the
+    kinds other than the new student's."""
 
     @property
     def label(self) -> str:
         """The canonical spelling, e.g. ``"again-r fine-tune"``."""
+        if self.mismatched:
+            return f"{self.algorithm} {MISMATCHED}"
         return f"{self.algorithm} {FINE_TUNE}" if self.fine_tune else self.algorithm
 
     @property
     def slug(self) -> str:
         """The spelling used in run and student ids, e.g. ``"again-r-ft"``."""
+        if self.mismatched:
+            return f"{self.algorithm}-mm"
         return f"{self.algorithm}-ft" if self.fine_tune else self.algorithm
+
+    @property
+    def is_classroom(self) -> bool:
+        """A classroom teacher (classroom-again), which learns from the classroom's pool."""
+        return needs_classroom(self.algorithm)
 
     @property
     def is_second_run(self) -> bool:
         return self.algorithm in SECOND_RUNS
 
 
-CONDITION_ORDER: tuple[Condition, ...] = (
+_PAPER_ORDER: tuple[Condition, ...] = (
     *(Condition(name, ft) for name in reversed(SECOND_RUNS) for ft in (False, True)),
     Condition(FIRST_RUN),
     *(Condition(name) for name in ("oracle", "random")),
 )
-"""The paper's Table 1 order (AGAIN-R first, the baselines last)."""
+CLASSROOM_CONDITIONS: tuple[Condition, ...] = (
+    Condition("classroom-again"),
+    Condition("classroom-again", mismatched=True),
+)
+CONDITION_ORDER: tuple[Condition, ...] = (*CLASSROOM_CONDITIONS, *_PAPER_ORDER)
+"""Table 1's order: classroom teaching, then the paper's (AGAIN-R first, baselines last)."""
+SEED_ORDER: tuple[Condition, ...] = (*_PAPER_ORDER, *CLASSROOM_CONDITIONS)
+"""Condition i owns child 1 + i of its seed's seed sequence; new conditions are appended,
+so that adding one never changes the seeds of the others."""
 
 
 def parse_condition(text: str) -> Condition:
@@ -92,14 +120,15 @@ def parse_condition(text: str) -> Condition:
         raise ValueError(f"a condition is a string, got {text!r}")
     match = _FINE_TUNE_FORMS.match(text)
     name, fine_tune = (match.group(1), True) if match else (text.strip(), False)
+    mismatched = False
+    if not match and name.endswith(f" {MISMATCHED}"):
+        name, mismatched = name.removesuffix(MISMATCHED).strip(), True
     if name not in TEACHER_NAMES:
         raise ValueError(f"unknown condition {text!r}: the teachers are {', '.join(TEACHER_NAMES)}")
-    if needs_classroom(name):
-        raise ValueError(
-            f"condition {text!r}: experiments cannot run classroom teaching yet (the teacher "
-            "service does not keep a classroom's pool of elders); the teacher itself is in "
-            "teacher_service.teachers, and benchmarks/classroom_toy.py runs it in-process"
-        )
+    if mismatched and not needs_classroom(name):
+        raise ValueError(f"condition {text!r}: only classroom teachers have a mismatched control")
+    if mismatched:
+        return Condition(name, mismatched=True)
     if fine_tune and name not in SECOND_RUNS:
         raise ValueError(
             f"condition {text!r}: only second runs ({', '.join(SECOND_RUNS)}) can fine-tune"
@@ -160,6 +189,9 @@ class ExperimentSpec:
     """Overrides of :class:`student_worker.sac.config.SACConfig` (walker students)."""
     max_restarts: int = 3
     """How often Ray restarts a dead worker before the run counts as failed."""
+    classroom: ClassroomStudy | None = None
+    """The classroom-teaching study (:mod:`orchestration.classroom_study`) instead of the
+    paper's two-stage protocol."""
     pretrained: str = ""
     """Walker: start every run's SAC networks from this pretrained walker instead of a
     random initialisation: a shipped name (``"walker-default-flat"``, see
@@ -210,6 +242,7 @@ class ExperimentSpec:
                     check_backend(overrides["gmm_backend"])
                 except ValueError as error:
                     raise ValueError(f"[teacher_hyperparameters.{name}]: {error}") from None
+        self._check_classroom()
         if self.pretrained and not kind.has_networks:
             raise ValueError(
                 f"pretrained is for walker students; the {self.student} has no networks"
@@ -217,6 +250,31 @@ class ExperimentSpec:
         if kind.uses_test_set and self.test_set:
             if self.test_set not in TEST_SET_NAMES:
                 raise ValueError(f"test_set must be one of {TEST_SET_NAMES}, got {self.test_set!r}")
+
+    def _check_classroom(self) -> None:
+        classroom_conditions = [c.label for c in self.conditions if c.is_classroom]
+        if self.classroom is None:
+            if classroom_conditions:
+                raise ValueError(
+                    f"conditions {classroom_conditions} need a [classroom] table (its kinds "
+                    "and elders; see orchestration.classroom_study)"
+                )
+            return
+        check_kinds(self.student, self.classroom, self.toy)
+        second = [c.label for c in self.conditions if c.is_second_run]
+        if second:
+            raise ValueError(
+                f"a classroom study runs classroom teachers and baselines, not the paper's "
+                f"second runs {second}"
+            )
+        if any(c.mismatched for c in self.conditions) and len(self.classroom.kinds) < 2:
+            raise ValueError("the mismatched control needs a classroom of at least two kinds")
+        for key in self.classroom.teacher_hyperparameters():
+            if key in self.teacher_hyperparameters.get("classroom-again", {}):
+                raise ValueError(
+                    f"[teacher_hyperparameters.classroom-again] {key}: set it in [classroom] "
+                    "(the elders' assessments take it from there too)"
+                )
 
     @property
     def unit(self) -> str:
@@ -230,6 +288,8 @@ class ExperimentSpec:
 
     @property
     def needs_first_run(self) -> bool:
+        if self.classroom is not None:
+            return False  # its ALP-GMM runs are baselines, its elders their own stage
         return any(c.algorithm == FIRST_RUN or c.is_second_run for c in self.conditions)
 
     def ordered_conditions(self) -> list[Condition]:
@@ -304,6 +364,7 @@ def spec_from_dict(data: dict[str, Any]) -> ExperimentSpec:
         sac=sac,
         max_restarts=int(data.get("max_restarts", default["max_restarts"])),
         pretrained=str(data.get("pretrained", default["pretrained"])),
+        classroom=study_from_dict(_table(data, "classroom")) if "classroom" in data else None,
     )
 
 
@@ -343,7 +404,13 @@ def spec_to_dict(spec: ExperimentSpec) -> dict[str, Any]:
         "teacher_hyperparameters": spec.teacher_hyperparameters,
         "toy": asdict(spec.toy),
         "sac": spec.sac,
+        **({} if spec.classroom is None else {"classroom": _study_dict(spec.classroom)}),
     }
+
+
+def _study_dict(study: ClassroomStudy) -> dict[str, Any]:
+    values = asdict(study)
+    return {k: list(v) if isinstance(v, tuple) else v for k, v in values.items()}
 
 
 def spec_to_toml(spec: ExperimentSpec) -> str:
