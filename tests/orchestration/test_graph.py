@@ -65,3 +65,29 @@ def test_walker_runs_get_their_own_learner_seeds():
     graph = build_run_graph(spec)
     assert graph.runs["random.s00"].learner_seed != graph.runs["oracle.s00"].learner_seed
     assert graph.runs["random.s00"].condition == Condition("random")
+
+
+def test_the_classroom_study_graph_elders_first_then_new_students_of_random_kinds():
+    spec = load_preset("classroom-toy")
+    graph = build_run_graph(spec)
+    elders = [r for r in graph.runs.values() if r.elder]
+    assert len(elders) == 20 and {r.kind for r in elders} == {"r0", "r1", "r2", "r3"}
+    assert all(not r.reported and r.condition.algorithm == "alp-gmm" for r in elders)
+    elder_stages = sorted(k for k, s in graph.stages.items() if s.kind == "elder")
+    assert len(elder_stages) == 20
+    for seed in spec.seeds:
+        runs = [r for r in graph.runs.values() if r.seed_id == seed]
+        assert len(runs) == 4 and len({r.kind for r in runs}) == 1, "one kind per seed"
+        assert len({r.learner_seed for r in runs}) == 1, "the toy: one grid per seed"
+    for stage in graph.stages.values():
+        run = graph.runs[stage.run_id]
+        if run.condition.is_classroom:
+            assert stage.kind == "classroom" and sorted(stage.depends_on) == elder_stages
+        elif not run.elder:
+            assert stage.kind == "baseline" and stage.depends_on == ()
+    kinds = [graph.runs[f"random.s{s:02d}"].kind for s in spec.seeds]
+    assert len(set(kinds)) > 1, "kinds are drawn per seed"
+    # The same root seed gives the same graph; another gives other seeds.
+    assert build_run_graph(spec) == graph
+    other = build_run_graph(dataclasses.replace(spec, root_seed=1))
+    assert other.runs["elder.r0.e00"].teacher_seed != graph.runs["elder.r0.e00"].teacher_seed

@@ -9,10 +9,12 @@ import pytest
 from orchestration.cli_run import load_preset, preset_names
 from orchestration.spec import (
     CONDITION_ORDER,
+    SEED_ORDER,
     Condition,
     load_experiment,
     parse_condition,
     spec_from_dict,
+    spec_to_dict,
     spec_to_toml,
 )
 
@@ -31,9 +33,28 @@ def test_condition_spellings():
         parse_condition("again-x")
 
 
-def test_table_one_has_fifteen_conditions():
-    assert len(CONDITION_ORDER) == 15
-    assert CONDITION_ORDER[0] == Condition("again-r")
+def test_table_one_has_the_papers_fifteen_conditions_after_classroom_teaching():
+    assert len(CONDITION_ORDER) == 17
+    assert CONDITION_ORDER[:3] == (
+        Condition("classroom-again"),
+        Condition("classroom-again", mismatched=True),
+        Condition("again-r"),
+    )
+    # Seeds follow SEED_ORDER: the paper's conditions first, in their old places.
+    assert SEED_ORDER[:15] == CONDITION_ORDER[2:] and SEED_ORDER[15:] == CONDITION_ORDER[:2]
+
+
+def test_classroom_conditions_parse_and_a_study_round_trips():
+    assert parse_condition("classroom-again mismatched") == Condition(
+        "classroom-again", mismatched=True
+    )
+    assert Condition("classroom-again", mismatched=True).slug == "classroom-again-mm"
+    spec = load_preset("classroom-toy")
+    assert spec.classroom is not None and spec.classroom.kinds == ("r0", "r1", "r2", "r3")
+    assert spec_from_dict(spec_to_dict(spec)) == spec
+    for name in ("classroom-walker-default", "classroom-walker-short"):
+        walker = load_preset(name)
+        assert walker.classroom is not None and walker.classroom.kinds == ("default", "short")
 
 
 def test_seeds_as_count_or_list_and_defaults():
@@ -66,7 +87,37 @@ def test_seeds_as_count_or_list_and_defaults():
         ({"teacher_hyperparameters": {"alp-gmm": {"rhoo": 0.1}}}, "unknown"),
         ({"teacher_hyperparameters": {"again-r": {"gmm_backend": "torch"}}}, "GMM backend"),
         ({"conditions": ["random", "random"]}, "twice"),
-        ({"conditions": ["classroom-again"]}, "cannot run classroom teaching yet"),
+        ({"conditions": ["classroom-again"]}, "need a \\[classroom\\] table"),
+        ({"conditions": ["alp-gmm mismatched"]}, "only classroom teachers have a mismatched"),
+        (
+            {"conditions": ["classroom-again"], "classroom": {"kinds": ["r9"]}},
+            "toy students have the kinds",
+        ),
+        (
+            {
+                "conditions": ["classroom-again"],
+                "classroom": {"kinds": ["r0"]},
+                "toy": {"grid_transform": "flip"},
+            },
+            "grid_transform",
+        ),
+        (
+            {
+                "conditions": ["classroom-again mismatched"],
+                "classroom": {"kinds": ["r0"]},
+                "toy": {"grid_transform": "none"},
+            },
+            "at least two kinds",
+        ),
+        (
+            {
+                "conditions": ["again-r"],
+                "classroom": {"kinds": ["r0"]},
+                "toy": {"grid_transform": "none"},
+            },
+            "not the paper's second runs",
+        ),
+        ({"classroom": {"kinds": ["r0"], "elders": 3}}, "unknown keys \\['elders'\\]"),
         ({"name": "a b"}, "name must be"),
         ({"name": "ab\n"}, "name must be"),
         ({"pretrained": "walker-default-flat"}, "pretrained is for walker students"),
