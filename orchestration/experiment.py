@@ -317,7 +317,14 @@ def run_experiment(spec: ExperimentSpec, options: RunOptions) -> ExperimentOutco
     started_ray = False
     if not ray.is_initialized():
         if options.ray_address is None:
-            ray.init(num_cpus=options.num_cpus, include_dashboard=False, log_to_driver=True)
+            # address="local": a Ray of its own, even when another one runs on this
+            # machine (ray.init() would join that one, or refuse num_cpus).
+            ray.init(
+                address="local",
+                num_cpus=options.num_cpus,
+                include_dashboard=False,
+                log_to_driver=True,
+            )
         else:
             ray.init(address=options.ray_address)
         started_ray = True
