@@ -71,10 +71,12 @@ def test_the_classroom_study_graph_elders_first_then_new_students_of_random_kind
     spec = load_preset("classroom-toy")
     graph = build_run_graph(spec)
     elders = [r for r in graph.runs.values() if r.elder]
-    assert len(elders) == 20 and {r.kind for r in elders} == {"r0", "r1", "r2", "r3"}
+    assert spec.classroom is not None
+    count = len(spec.classroom.kinds) * spec.classroom.elders_per_kind
+    assert len(elders) == count and {r.kind for r in elders} == {"r0", "r1", "r2", "r3"}
     assert all(not r.reported and r.condition.algorithm == "alp-gmm" for r in elders)
     elder_stages = sorted(k for k, s in graph.stages.items() if s.kind == "elder")
-    assert len(elder_stages) == 20
+    assert len(elder_stages) == count
     for seed in spec.seeds:
         runs = [r for r in graph.runs.values() if r.seed_id == seed]
         assert len(runs) == 4 and len({r.kind for r in runs}) == 1, "one kind per seed"
