@@ -129,6 +129,8 @@ def run(args: argparse.Namespace) -> int:
             f"paper's {PAPER_STEPS_PER_CPU_S:.0f} env steps/s per CPU (20M steps in 30 h)",
             file=sys.stderr,
         )
+    if spec.classroom is not None:
+        print(_assessment_cost(spec, graph), file=sys.stderr)
     if args.dry_run:
         for stage in graph.stages.values():
             after = f" after {', '.join(stage.depends_on)}" if stage.depends_on else ""
@@ -172,6 +174,20 @@ def run(args: argparse.Namespace) -> int:
         print("run the same command again to retry them", file=sys.stderr)
         return 1
     return 0
+
+
+def _assessment_cost(spec: Any, graph: Any) -> str:
+    """A classroom study's assessments: test episodes on top of the training budget."""
+    from student_worker.kinds import student_kind
+
+    study = spec.classroom
+    dim = len(student_kind(spec.student).task_space[1])
+    assessed = sum(1 for r in graph.runs.values() if r.elder or r.condition.is_classroom)
+    episodes = 2 * assessed * study.pretest_grid**dim
+    return (
+        f"plus {episodes:,} assessment episodes (a pre-test and a final one of "
+        f"{study.pretest_grid**dim} tasks for each of {assessed} runs), not in the estimate"
+    )
 
 
 class _StopRequest(threading.Event):

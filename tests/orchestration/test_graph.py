@@ -93,3 +93,16 @@ def test_the_classroom_study_graph_elders_first_then_new_students_of_random_kind
     assert build_run_graph(spec) == graph
     other = build_run_graph(dataclasses.replace(spec, root_seed=1))
     assert other.runs["elder.r0.e00"].teacher_seed != graph.runs["elder.r0.e00"].teacher_seed
+
+
+def test_the_walker_classroom_presets_are_costed_by_the_dry_run(capsys):
+    from orchestration.cli import main
+
+    for body in ("default", "short"):
+        assert main(["run", "--preset", f"classroom-walker-{body}", "--dry-run"]) == 0
+        captured = capsys.readouterr()
+        assert f"'classroom-walker-{body}': walker-{body}" in captured.err
+        assert "estimated cost: 2,040 CPU-hours" in captured.err
+        assert "plus 34,200 assessment episodes" in captured.err
+        assert "elder.short.e07:elder: to 10000000 env steps" in captured.out
+        assert "classroom-again-mm.s29:classroom: to 10000000 env steps after" in captured.out
