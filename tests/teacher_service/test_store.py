@@ -14,7 +14,7 @@ import pytest
 from teacher_service.errors import AlreadyExistsError, DataLossError, NotFoundError, StoreError
 from teacher_service.models import ClassroomSpec, TeacherSpec
 from teacher_service.registry import BlockingRegistry, Limits
-from teacher_service.store import Store
+from teacher_service.store import SCHEMA_VERSION, Store
 from tests.teacher_service.conftest import same_state
 
 SPEC = ClassroomSpec("room", ("height", "spacing"), (0.0, 0.0), (3.0, 6.0), (0.0, 1.0))
@@ -298,7 +298,7 @@ def test_a_schema_1_database_is_migrated_and_continues_exactly(tmp_path: Path) -
     migrated.close()
     with sqlite3.connect(db) as conn:
         version = conn.execute("SELECT value FROM meta WHERE key='schema_version'").fetchone()
-    assert version == ("3",)
+    assert version == (str(SCHEMA_VERSION),)
 
 
 def _continue(db: str, task: Any) -> list[list[float]]:
@@ -513,7 +513,7 @@ def test_a_schema_2_database_pins_the_earlier_teacher_defaults(tmp_path: Path) -
     with sqlite3.connect(db) as conn:
         version = conn.execute("SELECT value FROM meta WHERE key='schema_version'").fetchone()
         assert conn.execute("SELECT COUNT(*) FROM snapshots").fetchone()[0] == len(students)
-    assert version == ("3",)
+    assert version == (str(SCHEMA_VERSION),)
 
 
 def _sid_of(conn: sqlite3.Connection, key: int) -> str:
@@ -543,3 +543,37 @@ def _continue_all(db: str, tasks: dict[str, Any]) -> dict[str, list[list[float]]
     for suffix in ("", "-wal", "-shm"):
         Path(copy + suffix).unlink(missing_ok=True)
     return seen
+
+
+def test_a_schema_3_database_gains_the_pool_and_its_students_continue(tmp_path: Path) -> None:
+    """3 -> 4 adds the pool table (classroom teaching); nothing stored before changes."""
+    db = str(tmp_path / "v3.db")
+    registry = BlockingRegistry(Store(db))
+    registry.create_classroom(SPEC)
+    registry.add_student("room", "s", TeacherSpec("alp-gmm", 3, {"fit_rate": 20}))
+    task = registry.sample_task("room", "s")
+    for _ in range(30):
+        ack = registry.report_episode("room", "s", task.task_id, reward_of(task.values), None, True)
+        assert ack.next is not None
+        task = ack.next
+    registry.close()
+    with sqlite3.connect(db) as conn:  # as the earlier release left it
+        conn.execute("DROP TABLE pool")
+        conn.execute("UPDATE meta SET value = '3' WHERE key = 'schema_version'")
+    migrated = BlockingRegistry(Store(db))
+    assert migrated.get_student("room", "s").episodes == 30
+    assert migrated.report_episode("room", "s", task.task_id, 0.5, None, True).episodes == 31
+    migrated.close()
+    with sqlite3.connect(db) as conn:
+        version = conn.execute("SELECT value FROM meta WHERE key='schema_version'").fetchone()
+        assert conn.execute("SELECT COUNT(*) FROM pool").fetchone()[0] == 0
+    assert version == ("4",)
+
+
+def test_a_newer_database_is_refused_by_name(tmp_path: Path) -> None:
+    db = str(tmp_path / "v5.db")
+    Store(db).close()
+    with sqlite3.connect(db) as conn:
+        conn.execute("UPDATE meta SET value = '5' WHERE key = 'schema_version'")
+    with pytest.raises(StoreError, match="has schema version 5, this server reads version 4"):
+        Store(db)
