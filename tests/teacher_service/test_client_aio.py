@@ -115,3 +115,33 @@ def test_an_async_stream_survives_a_server_restart_on_the_same_port(tmp_path: Pa
 
     asyncio.run(train())
     server.stop(0.5)
+
+
+def test_classroom_teaching_calls_as_coroutines() -> None:
+    from teacher_service.models import AssessmentPlan
+    from tests.teacher_service.classroom_helpers import CELLS, HIGH, LOW, REWARDS, drive, toy
+
+    with running_service() as (_, blocking):
+        blocking.create_classroom("room", LOW, HIGH, reward_range=REWARDS)
+        learner = toy(0)
+
+        async def elder() -> None:
+            async with AsyncTeacherClient(blocking.address) as client:
+                plan = AssessmentPlan(CELLS, 50, join_pool=False, kind="r0")
+                info = await client.add_student(
+                    "room", "e", "alp-gmm", seed=1, hyperparameters=FAST, assessments=plan
+                )
+                assert info.assessments is not None and info.assessments.kind == "r0"
+                tasks = (await client.assessment_plan("room", "e")).tasks
+                assert tasks.shape == (CELLS**2, 2)
+                await asyncio.to_thread(drive, blocking, "room", "e", learner, 50)
+                pre = await client.report_assessment(
+                    "room", "e", "pretest", 50, learner.profile(tasks)
+                )
+                assert not pre.duplicate and pre.choice is None
+                await asyncio.to_thread(drive, blocking, "room", "e", learner, 100)
+                await client.report_assessment("room", "e", "final", 150, learner.profile(tasks))
+                member = await client.add_to_pool("room", "e")
+                assert [m.student_id for m in await client.pool("room")] == [member.student_id]
+
+        asyncio.run(elder())
