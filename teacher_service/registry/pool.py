@@ -20,6 +20,7 @@ from __future__ import annotations
 
 import logging
 from collections.abc import Sequence
+from dataclasses import replace
 from typing import TYPE_CHECKING, Any
 
 from teacher_service.errors import FailedPreconditionError
@@ -201,11 +202,8 @@ def choice_of(teacher: object) -> ClassroomChoice | None:
         Neighbour(teacher.classroom[i].name, float(d), float(s))
         for i, d, s in zip(selection.neighbours, selection.distances, selection.scores, strict=True)
     )
-    return ClassroomChoice(
-        elders=base.elders,
-        excluded=base.excluded,
-        k=base.k,
-        pretrain_episodes=base.pretrain_episodes,
+    return replace(
+        base,
         pretest_due=False,
         elder=selection.name,
         pretest_episode=teacher.pretest_episode,
