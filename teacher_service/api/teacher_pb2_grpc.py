@@ -212,15 +212,16 @@ class TeacherServiceServicer:
         raise NotImplementedError('Method not implemented!')
 
     def AddToPool(self, request, context):
-        """Mark a student as an elder of its classroom's pool (it needs its PRETEST and FINAL
-        assessments and a fitted ALP-GMM curriculum); ALREADY_EXISTS if it is one.
+        """Mark a student as an elder of its classroom's pool. It needs its PRETEST and FINAL
+        assessments and a fitted ALP-GMM curriculum (FAILED_PRECONDITION names what is
+        missing); ALREADY_EXISTS if it is an elder already.
         """
         context.set_code(grpc.StatusCode.UNIMPLEMENTED)
         context.set_details('Method not implemented!')
         raise NotImplementedError('Method not implemented!')
 
     def GetPool(self, request, context):
-        """The classroom's pool of elders, in the order they joined.
+        """The classroom's pool of elders, in the order they joined (NOT_FOUND: no classroom).
         """
         context.set_code(grpc.StatusCode.UNIMPLEMENTED)
         context.set_details('Method not implemented!')

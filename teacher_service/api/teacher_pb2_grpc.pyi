@@ -69,11 +69,12 @@ class TeacherServiceStub:
     episodes); a classroom-again student's PRETEST makes the service choose its elder.
     """
     AddToPool: _grpc.UnaryUnaryMultiCallable[_teacher_pb2.AddToPoolRequest, _teacher_pb2.PoolMember]
-    """Mark a student as an elder of its classroom's pool (it needs its PRETEST and FINAL
-    assessments and a fitted ALP-GMM curriculum); ALREADY_EXISTS if it is one.
+    """Mark a student as an elder of its classroom's pool. It needs its PRETEST and FINAL
+    assessments and a fitted ALP-GMM curriculum (FAILED_PRECONDITION names what is
+    missing); ALREADY_EXISTS if it is an elder already.
     """
     GetPool: _grpc.UnaryUnaryMultiCallable[_teacher_pb2.GetPoolRequest, _teacher_pb2.Pool]
-    """The classroom's pool of elders, in the order they joined."""
+    """The classroom's pool of elders, in the order they joined (NOT_FOUND: no classroom)."""
 
 @_typing.type_check_only
 class TeacherServiceAsyncStub(TeacherServiceStub):
@@ -102,11 +103,12 @@ class TeacherServiceAsyncStub(TeacherServiceStub):
     episodes); a classroom-again student's PRETEST makes the service choose its elder.
     """
     AddToPool: _aio.UnaryUnaryMultiCallable[_teacher_pb2.AddToPoolRequest, _teacher_pb2.PoolMember]  # type: ignore[assignment]
-    """Mark a student as an elder of its classroom's pool (it needs its PRETEST and FINAL
-    assessments and a fitted ALP-GMM curriculum); ALREADY_EXISTS if it is one.
+    """Mark a student as an elder of its classroom's pool. It needs its PRETEST and FINAL
+    assessments and a fitted ALP-GMM curriculum (FAILED_PRECONDITION names what is
+    missing); ALREADY_EXISTS if it is an elder already.
     """
     GetPool: _aio.UnaryUnaryMultiCallable[_teacher_pb2.GetPoolRequest, _teacher_pb2.Pool]  # type: ignore[assignment]
-    """The classroom's pool of elders, in the order they joined."""
+    """The classroom's pool of elders, in the order they joined (NOT_FOUND: no classroom)."""
 
 class TeacherServiceServicer(metaclass=_abc_1.ABCMeta):
     @_abc_1.abstractmethod
@@ -222,8 +224,9 @@ class TeacherServiceServicer(metaclass=_abc_1.ABCMeta):
         request: _teacher_pb2.AddToPoolRequest,
         context: _ServicerContext,
     ) -> _typing.Union[_teacher_pb2.PoolMember, _abc.Awaitable[_teacher_pb2.PoolMember]]:
-        """Mark a student as an elder of its classroom's pool (it needs its PRETEST and FINAL
-        assessments and a fitted ALP-GMM curriculum); ALREADY_EXISTS if it is one.
+        """Mark a student as an elder of its classroom's pool. It needs its PRETEST and FINAL
+        assessments and a fitted ALP-GMM curriculum (FAILED_PRECONDITION names what is
+        missing); ALREADY_EXISTS if it is an elder already.
         """
 
     @_abc_1.abstractmethod
@@ -232,6 +235,6 @@ class TeacherServiceServicer(metaclass=_abc_1.ABCMeta):
         request: _teacher_pb2.GetPoolRequest,
         context: _ServicerContext,
     ) -> _typing.Union[_teacher_pb2.Pool, _abc.Awaitable[_teacher_pb2.Pool]]:
-        """The classroom's pool of elders, in the order they joined."""
+        """The classroom's pool of elders, in the order they joined (NOT_FOUND: no classroom)."""
 
 def add_TeacherServiceServicer_to_server(servicer: TeacherServiceServicer, server: _typing.Union[_grpc.Server, _aio.Server]) -> None: ...
