@@ -54,6 +54,8 @@ def _runs_by_key(report: FolderReport) -> dict[tuple[str, int], Run]:
 
 
 def _colour(condition: Condition) -> tuple[float, float, float, float]:
+    if condition.is_classroom:  # strong colours, apart from the paper's twenty
+        return tuple(matplotlib.colormaps["tab10"](8 if condition.mismatched else 3))  # type: ignore[return-value]
     colours = matplotlib.colormaps["tab20"]
     index = SEED_ORDER.index(condition)  # the paper's conditions keep their colours
     return tuple(colours(index % 20))  # type: ignore[return-value]
@@ -103,7 +105,8 @@ def learning_curves(report: FolderReport, path: Path) -> Path:
     others = [c for c in conditions if not c.fine_tune]
     tuned = [c for c in conditions if c.fine_tune]
     references = [c for c in conditions if not c.is_second_run]
-    panels: list[tuple[str, list[Condition]]] = [("second runs from scratch", others)]
+    first_title = "second runs from scratch" if spec.classroom is None else "new students"
+    panels: list[tuple[str, list[Condition]]] = [(first_title, others)]
     if tuned:
         panels.append(("fine-tuned second runs", [*tuned, *references]))
     figure = Figure(figsize=(6.5 * len(panels), 4.5), layout="constrained")
