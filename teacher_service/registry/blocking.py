@@ -14,10 +14,14 @@ from typing import Any, TypeVar
 from teacher_service.errors import UnavailableError
 from teacher_service.loop_thread import LoopThread
 from teacher_service.models import (
+    Assessment,
+    AssessmentAck,
+    AssessmentPlan,
     ClassroomInfo,
     ClassroomSpec,
     CurriculumView,
     IssuedTask,
+    PoolMember,
     ReportAck,
     StudentInfo,
     TeacherSpec,
@@ -90,9 +94,13 @@ class BlockingRegistry:
         spec: TeacherSpec,
         prior: dict[str, Any] | None = None,
         prior_from: str | None = None,
+        from_pool: Sequence[str] | None = None,
+        assessments: AssessmentPlan | None = None,
     ) -> StudentInfo:
         return self._call(
-            self.registry.add_student(classroom_id, student_id, spec, prior, prior_from)
+            self.registry.add_student(
+                classroom_id, student_id, spec, prior, prior_from, from_pool, assessments
+            )
         )
 
     def get_student(self, classroom_id: str, student_id: str) -> StudentInfo:
@@ -121,6 +129,23 @@ class BlockingRegistry:
 
     def export_prior(self, classroom_id: str, student_id: str) -> dict[str, Any]:
         return self._call(self.registry.export_prior(classroom_id, student_id))
+
+    def assessment_plan(self, classroom_id: str, student_id: str) -> AssessmentPlan:
+        return self._call(self.registry.assessment_plan(classroom_id, student_id))
+
+    def report_assessment(
+        self, classroom_id: str, student_id: str, assessment: Assessment
+    ) -> AssessmentAck:
+        return self._call(self.registry.report_assessment(classroom_id, student_id, assessment))
+
+    def add_to_pool(self, classroom_id: str, student_id: str) -> PoolMember:
+        return self._call(self.registry.add_to_pool(classroom_id, student_id))
+
+    def pool(self, classroom_id: str) -> list[PoolMember]:
+        async def on_the_loop() -> list[PoolMember]:  # the loop owns the registry
+            return self.registry.pool(classroom_id)
+
+        return self._call(on_the_loop())
 
     def close(self) -> None:
         """Commit what is queued, close the store and stop the loop."""

@@ -73,25 +73,41 @@ class Pools:
         reward_ranges: dict[str, tuple[float, float]],
     ) -> None:
         self._pools: dict[str, list[PoolMember]] = {}
+        self._next: dict[str, int] = {}
+        """Each classroom's next position (past every stored row, damaged or not)."""
+        self._unreadable: dict[str, set[str]] = {}
+        """Students whose stored pool row cannot be read: they stay out of the pool
+        (and cannot join again: their row is kept for a person to repair)."""
         for cid, position, sid, kind, episodes, elder in rows:
             if cid not in reward_ranges:
                 continue  # its classroom row is gone (cannot happen through the service)
-            members = self._pools.setdefault(cid, [])
-            if elder is None or position != len(members):
-                # Positions are written 0, 1, 2, ... and never change: a gap or an
-                # unreadable elder is damage; the pool keeps what precedes it.
-                log.error("the pool of classroom %r is damaged at position %d", cid, position)
+            self._next[cid] = max(self._next.get(cid, 0), position + 1)
+            try:
+                member = _member(sid, kind, position, episodes, elder, reward_ranges[cid])
+            except (KeyError, TypeError, ValueError):
+                log.error(
+                    "the pool of classroom %r has an unreadable elder %r at position %d; "
+                    "it is left out, its row kept as it is",
+                    cid,
+                    sid,
+                    position,
+                )
+                self._unreadable.setdefault(cid, set()).add(sid)
                 continue
-            members.append(_member(sid, kind, position, episodes, elder, reward_ranges[cid]))
+            self._pools.setdefault(cid, []).append(member)
 
     def members(self, classroom_id: str) -> list[PoolMember]:
         return list(self._pools.get(classroom_id, ()))
 
     def has(self, classroom_id: str, student_id: str) -> bool:
+        """Whether the student has a pool row (an unreadable one included)."""
+        if student_id in self._unreadable.get(classroom_id, ()):
+            return True
         return any(m.student_id == student_id for m in self._pools.get(classroom_id, ()))
 
     def forget(self, classroom_id: str) -> None:
-        self._pools.pop(classroom_id, None)
+        for table in (self._pools, self._next, self._unreadable):
+            table.pop(classroom_id, None)
 
     def join(self, student: Student, elder: Elder) -> tuple[PoolMember, Op]:
         """Append ``student`` as an elder; the store operation to commit with it."""
@@ -99,10 +115,12 @@ class Pools:
         members = self._pools.setdefault(cid, [])
         kind = student.plan.kind if student.plan is not None else ""
         data = elder.to_dict()
+        position = self._next.get(cid, 0)
+        self._next[cid] = position + 1
         member = _member(
             student.student_id,
             kind,
-            len(members),
+            position,
             student.teacher.episodes,
             data,
             student.classroom.reward_range,

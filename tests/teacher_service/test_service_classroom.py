@@ -253,3 +253,22 @@ def test_train_elder_helper_reports_the_join() -> None:
         ack = train_elder(client, "room", "e", 0, seed=1)
         assert ack.joined_pool and not ack.duplicate
         assert [m.student_id for m in client.pool("room")] == ["e"]
+
+
+def test_an_unreadable_pool_row_is_left_out_and_later_elders_still_join(tmp_path) -> None:
+    import sqlite3
+
+    db = str(tmp_path / "pool.db")
+    with running_service(db=db) as (_, client):
+        client.create_classroom("room", LOW, HIGH, reward_range=REWARDS)
+        for name, kind in (("a", 0), ("b", 2)):
+            assert train_elder(client, "room", name, kind, seed=3).joined_pool
+    with sqlite3.connect(db) as conn:
+        conn.execute("UPDATE pool SET elder = '{not json' WHERE student_id = 'a'")
+    with running_service(db=db) as (_, client):
+        assert [(m.student_id, m.position) for m in client.pool("room")] == [("b", 1)]
+        assert client.get_student("room", "a").in_pool  # its row is kept, for repair
+        with pytest.raises(AlreadyExistsError):
+            client.add_to_pool("room", "a")
+        assert train_elder(client, "room", "c", 0, seed=4).joined_pool
+        assert [(m.student_id, m.position) for m in client.pool("room")] == [("b", 1), ("c", 2)]
