@@ -94,3 +94,20 @@ def test_walker_run_crash_resume_and_fine_tune(service, tmp_path):
     assert client.get_student("walker", "second").episodes == len(
         RunFolder(tmp_path / "second").read_journal()
     )
+
+
+def test_a_walker_assessment_is_its_deterministic_returns_on_the_tasks():
+    import numpy as np
+
+    from student_worker.kinds import make_learner
+    from student_worker.test_sets import evaluate
+
+    torch.set_num_threads(1)
+    learner = make_learner(LearnerSpec("walker-default", seed=5, sac=SAC))
+    tasks = np.array([[0.0, 1.0], [2.5, 4.0]])
+    returns = learner.assess(tasks)
+    assert len(returns) == 2 and all(np.isfinite(returns))
+    # The same episodes an evaluation on those tasks runs, and it trains on none of them.
+    again = evaluate(learner._policy, learner.eval_env, tasks, seed=5).returns  # type: ignore[attr-defined]
+    assert returns == [float(r) for r in again]
+    assert learner.assess(tasks) == returns
