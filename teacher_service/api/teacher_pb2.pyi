@@ -1028,7 +1028,13 @@ class AddStudentRequest(_message.Message):
 
     @_builtins.property
     def assessments(self) -> Global___AssessmentPlan:
-        """Assessments this student takes (classroom teaching). A classroom-again student's
+        """Classroom errors: INVALID_ARGUMENT for classroom-again without PriorSource.classroom,
+        PriorSource.classroom for another teacher, a bad plan (pretest_grid < 1, a grid of more
+        than 10^6 tasks, a malformed kind), join_pool for a teacher that fits no GMMs, a plan
+        disagreeing with classroom-again's hyperparameters; FAILED_PRECONDITION for an empty
+        pool, no elder of the kinds asked for, or none whose pre-test was taken at the
+        student's pretrain_episodes.
+        Assessments this student takes (classroom teaching). A classroom-again student's
         plan follows its hyperparameters pretest_grid and pretrain_episodes (a plan given
         here must agree; its join_pool and kind are kept). Absent: none for other teachers.
         """
