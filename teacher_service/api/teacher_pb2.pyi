@@ -529,7 +529,7 @@ class ReportAssessmentResponse(_message.Message):
     length or with a non-finite value, an episode beyond the student's count;
     FAILED_PRECONDITION for a student without an assessment plan, a PRETEST before
     pretrain_episodes, a second assessment of a kind with other values, a FINAL before the
-    PRETEST. Nothing is stored then. A retry (the same kind, episode and returns) is
+    PRETEST (or at an earlier episode). Nothing is stored then. A retry (the same kind, episode and returns) is
     acknowledged with duplicate = true and applied once.
     """
 

@@ -102,10 +102,18 @@ class Assessments:
                 f"the pre-test comes after {plan.pretrain_episodes} pre-training episodes; "
                 f"this one was taken at episode {assessment.episode}"
             )
-        if assessment.kind == FINAL and PRETEST not in student.assessments:
-            raise FailedPreconditionError(
-                f"student {student.student_id!r} sent its final assessment before its pre-test"
-            )
+        if assessment.kind == FINAL:
+            pretest = student.assessments.get(PRETEST)
+            if pretest is None:
+                raise FailedPreconditionError(
+                    f"student {student.student_id!r} sent its final assessment before its "
+                    "pre-test"
+                )
+            if assessment.episode < pretest.episode:
+                raise FailedPreconditionError(
+                    f"a final assessment at episode {assessment.episode} precedes the "
+                    f"pre-test at episode {pretest.episode}"
+                )
         return checked
 
     async def _apply(

@@ -163,6 +163,8 @@ def test_bad_assessments_are_refused_by_name_and_store_nothing(
     client.report_assessment("room", "plain", "pretest", 20, good)
     with pytest.raises(FailedPreconditionError, match="already took its pretest"):
         client.report_assessment("room", "plain", "pretest", 20, [1.0] * 16)
+    with pytest.raises(FailedPreconditionError, match="precedes the pre-test at episode 20"):
+        client.report_assessment("room", "plain", "final", 19, good)
     # A final assessment of a student whose ALP-GMM could not fit yet: recorded, not joined.
     ack = client.report_assessment("room", "plain", "final", 20, good)
     assert not ack.joined_pool and "fitted no GMM" in ack.pool_refusal
