@@ -106,8 +106,7 @@ class Assessments:
             pretest = student.assessments.get(PRETEST)
             if pretest is None:
                 raise FailedPreconditionError(
-                    f"student {student.student_id!r} sent its final assessment before its "
-                    "pre-test"
+                    f"student {student.student_id!r} sent its final assessment before its pre-test"
                 )
             if assessment.episode < pretest.episode:
                 raise FailedPreconditionError(
