@@ -65,3 +65,44 @@ def test_walker_runs_get_their_own_learner_seeds():
     graph = build_run_graph(spec)
     assert graph.runs["random.s00"].learner_seed != graph.runs["oracle.s00"].learner_seed
     assert graph.runs["random.s00"].condition == Condition("random")
+
+
+def test_the_classroom_study_graph_elders_first_then_new_students_of_random_kinds():
+    spec = load_preset("classroom-toy")
+    graph = build_run_graph(spec)
+    elders = [r for r in graph.runs.values() if r.elder]
+    assert spec.classroom is not None
+    count = len(spec.classroom.kinds) * spec.classroom.elders_per_kind
+    assert len(elders) == count and {r.kind for r in elders} == {"r0", "r1", "r2", "r3"}
+    assert all(not r.reported and r.condition.algorithm == "alp-gmm" for r in elders)
+    elder_stages = sorted(k for k, s in graph.stages.items() if s.kind == "elder")
+    assert len(elder_stages) == count
+    for seed in spec.seeds:
+        runs = [r for r in graph.runs.values() if r.seed_id == seed]
+        assert len(runs) == 4 and len({r.kind for r in runs}) == 1, "one kind per seed"
+        assert len({r.learner_seed for r in runs}) == 1, "the toy: one grid per seed"
+    for stage in graph.stages.values():
+        run = graph.runs[stage.run_id]
+        if run.condition.is_classroom:
+            assert stage.kind == "classroom" and sorted(stage.depends_on) == elder_stages
+        elif not run.elder:
+            assert stage.kind == "baseline" and stage.depends_on == ()
+    kinds = [graph.runs[f"random.s{s:02d}"].kind for s in spec.seeds]
+    assert len(set(kinds)) > 1, "kinds are drawn per seed"
+    # The same root seed gives the same graph; another gives other seeds.
+    assert build_run_graph(spec) == graph
+    other = build_run_graph(dataclasses.replace(spec, root_seed=1))
+    assert other.runs["elder.r0.e00"].teacher_seed != graph.runs["elder.r0.e00"].teacher_seed
+
+
+def test_the_walker_classroom_presets_are_costed_by_the_dry_run(capsys):
+    from orchestration.cli import main
+
+    for body in ("default", "short"):
+        assert main(["run", "--preset", f"classroom-walker-{body}", "--dry-run"]) == 0
+        captured = capsys.readouterr()
+        assert f"'classroom-walker-{body}': walker-{body}" in captured.err
+        assert "estimated cost: 2,040 CPU-hours" in captured.err
+        assert "plus 34,200 assessment episodes" in captured.err
+        assert "elder.short.e07:elder: to 10000000 env steps" in captured.out
+        assert "classroom-again-mm.s29:classroom: to 10000000 env steps after" in captured.out
