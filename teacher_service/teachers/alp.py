@@ -7,6 +7,15 @@ found with a KD-tree over most of the history plus a brute-force scan of the few
 added since the tree was last rebuilt. The tree is rebuilt when that unindexed tail
 exceeds ``O(sqrt(n))`` points, which keeps both the scan and the amortised rebuild cost
 sub-linear per episode.
+
+That tree-plus-tail search is *the* definition of the neighbour chosen, ties included
+(the tree's pick among equidistant points, then the tail only if strictly nearer). A
+short history (up to :data:`BRUTE_FORCE_MAX` points) is searched faster by one
+vectorised scan of every point, which returns the same neighbour whenever it is clear:
+nearer than every other point by a relative margin far above round-off. When it is not
+(exact duplicates, e.g. tasks clipped onto a corner of the box, or a near-tie), the
+tree-plus-tail search decides, as before; the tree is built on demand from the same
+points, so it is the tree the rebuild schedule implies. See docs/teacher-algorithms.md.
 """
 
 from __future__ import annotations
@@ -17,10 +26,19 @@ from typing import Any
 import numpy as np
 from scipy.spatial import cKDTree
 
-__all__ = ["ALP_WARMUP", "ALPHistory"]
+__all__ = ["ALP_WARMUP", "BRUTE_FORCE_MAX", "ALPHistory"]
 
 ALP_WARMUP = 5
 """While the history holds this many entries or fewer, the ALP of a new episode is 0."""
+
+BRUTE_FORCE_MAX = 1024
+"""Histories up to this size are scanned whole (numpy) instead of querying the KD-tree:
+below about a thousand 2-D points one scan costs less than one ``cKDTree.query`` call."""
+
+_CLEAR_MARGIN = 1e-9
+"""A nearest point is *clear* when every other point is farther by this relative margin
+in squared distance: far above the ~1e-16 round-off of any way of computing it, so every
+exact search (the KD-tree's included) picks it."""
 
 _MIN_TAIL = 64
 _INITIAL_CAPACITY = 1024
@@ -37,6 +55,7 @@ class ALPHistory:
         self._size = 0
         self._indexed = 0  # history[:_indexed] is in the tree, the tail is scanned
         self._tree: cKDTree | None = None
+        """The KD-tree over ``history[:_indexed]``, built on first need after a rebuild."""
 
     def __len__(self) -> int:
         return self._size
@@ -71,8 +90,21 @@ class ALPHistory:
             self._rebuild(self._size)
 
     def _nearest(self, task: np.ndarray) -> int:
+        if self._size <= BRUTE_FORCE_MAX:
+            offsets = self._tasks[: self._size] - task
+            squared = np.einsum("ij,ij->i", offsets, offsets)
+            j = int(squared.argmin())
+            clear = np.count_nonzero(squared <= squared[j] * (1.0 + _CLEAR_MARGIN)) == 1
+            if clear:
+                return j
+        return self._nearest_by_tree(task)
+
+    def _nearest_by_tree(self, task: np.ndarray) -> int:
+        """The reference search: the KD-tree's nearest, or the tail's if strictly nearer."""
         best_index, best_sq = -1, math.inf
-        if self._tree is not None:
+        if self._indexed > 0:
+            if self._tree is None:
+                self._tree = _kd_tree(self._tasks[: self._indexed])
             distance, index = self._tree.query(task)
             best_index, best_sq = int(index), float(distance) ** 2
         if self._indexed < self._size:
@@ -85,7 +117,9 @@ class ALPHistory:
         return best_index
 
     def _rebuild(self, upto: int) -> None:
-        self._tree = cKDTree(self._tasks[:upto].copy(), balanced_tree=False, compact_nodes=False)
+        # Past BRUTE_FORCE_MAX every search queries the tree; below, few ever do, so the
+        # tree is built when one first needs it.
+        self._tree = _kd_tree(self._tasks[:upto]) if upto > BRUTE_FORCE_MAX else None
         self._indexed = upto
 
     def _grow(self) -> None:
@@ -125,3 +159,9 @@ class ALPHistory:
         if indexed > 0:
             history._rebuild(indexed)
         return history
+
+
+def _kd_tree(points: np.ndarray) -> cKDTree:
+    # These build options fix the tree's shape, and with it its pick among equidistant
+    # points: they must stay as the histories stored so far were searched with.
+    return cKDTree(points.copy(), balanced_tree=False, compact_nodes=False)

@@ -4,7 +4,7 @@ import math
 
 import numpy as np
 
-from teacher_service.teachers.alp import ALP_WARMUP, ALPHistory
+from teacher_service.teachers.alp import ALP_WARMUP, BRUTE_FORCE_MAX, ALPHistory
 
 
 def brute_force_alp(tasks, rewards, task, reward):
@@ -60,3 +60,24 @@ def test_state_round_trip_keeps_answers():
         assert clone.alp(task, reward) == history.alp(task, reward)
         history.add(task, reward, 0.0)
         clone.add(task, reward, 0.0)
+
+
+def test_the_short_history_scan_picks_the_reference_neighbour_ties_included():
+    """Up to BRUTE_FORCE_MAX points a whole-history scan replaces the KD-tree query; it
+    must choose exactly the neighbour of the tree-plus-tail search, also among exact
+    duplicates (tasks clipped onto the box's corners and edges) and near-ties."""
+    rng = np.random.default_rng(3)
+    history = ALPHistory(2)
+    low, high = np.array([0.0, 0.0]), np.array([3.0, 6.0])
+    checked = 0
+    while len(history) < BRUTE_FORCE_MAX + 200:
+        # Wide draws clipped to the box: many exact duplicates on corners and edges.
+        task = np.minimum(np.maximum(rng.normal([1.5, 3.0], [2.5, 5.0]), low), high)
+        if rng.random() < 0.05 and len(history) > 0:  # a near-tie: an old point, nudged
+            task = history.tasks[rng.integers(len(history))] * (1 + 1e-15)
+        if len(history) > ALP_WARMUP:
+            assert history._nearest(task) == history._nearest_by_tree(task)
+            checked += 1
+        history.add(task, float(rng.random()), 0.0)
+    duplicates = len(history) - len({tuple(t) for t in history.tasks.tolist()})
+    assert duplicates > 50 and checked > BRUTE_FORCE_MAX
