@@ -13,7 +13,8 @@ round to round, so that a change of the machine's load falls on every server ali
 Server CPU (user + system, the server and its refit worker processes, from /proc) per
 report is the figure: unlike wall time, it does not grow when other processes take the
 cores. It is printed per round and as the median of the rounds, with the ratios
-this / other and this / echo.
+this / other and this / echo. ``refit_share`` is the part of it spent fitting GMMs in
+the refit worker: work the echo server has no counterpart for.
 """
 
 from __future__ import annotations
@@ -52,12 +53,23 @@ def start_server_of(root: Path, db: Path) -> tuple[subprocess.Popen[str], str]:
     return process, line.split()[2]
 
 
+def own_cpu_s(pid: int) -> float:
+    """CPU seconds of process ``pid`` alone (its threads, not its children)."""
+    fields = Path(f"/proc/{pid}/stat").read_text().rsplit(")", 1)[1].split()
+    return (int(fields[11]) + int(fields[12])) / os.sysconf("SC_CLK_TCK")
+
+
 def run_teacher(root: Path) -> dict[str, float]:
+    """The load against one checkout's server; ``refit_share`` is the part of the server's
+    CPU spent in its refit worker process (GMM fits), over the whole run."""
     db = Path(tempfile.mkdtemp()) / "load.db"
     server, address = start_server_of(root, db)
     try:
         bench.setup_classroom(address, SHAPE[0], "alp-gmm")
-        return bench.run_load("aio", address, server.pid, *SHAPE)
+        tree0, own0 = bench.process_tree_cpu_s(server.pid), own_cpu_s(server.pid)
+        result = bench.run_load("aio", address, server.pid, *SHAPE)
+        tree, own = bench.process_tree_cpu_s(server.pid) - tree0, own_cpu_s(server.pid) - own0
+        return {**result, "refit_share": (tree - own) / tree}
     finally:
         bench.stop_server(server)
 
@@ -87,7 +99,7 @@ def main() -> None:
         for name in order[round_ % 3 :] + order[: round_ % 3]:
             result = runs[name]()
             cpu[name].append(result["server_us"])
-            shown = {k: round(v, 1) for k, v in result.items()}
+            shown = {k: round(v, 2) for k, v in result.items()}
             print(f"round {round_ + 1} {name:5} {shown}  load {os.getloadavg()[0]:.1f}", flush=True)
     median = {name: statistics.median(values) for name, values in cpu.items()}
     print("median server us/report:", {k: round(v, 1) for k, v in median.items()})
