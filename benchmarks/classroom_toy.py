@@ -39,7 +39,7 @@ import numpy as np
 from orchestration.statistics import welch_mark, welch_p
 from student_worker.hardware import describe
 from student_worker.toy import ToyStudent, ToyStudentConfig
-from teacher_service.teachers import Elder, Prior, make_teacher
+from teacher_service.teachers import Elder, make_teacher
 from teacher_service.teachers.classroom import pretest_tasks
 from teacher_service.teachers.task_space import TaskSpace
 from teacher_service.threads import limit_threads
@@ -86,7 +86,7 @@ def train_elder(job: tuple[int, int, int, int, int]) -> dict[str, Any]:
     pre, _ = train(teacher, student, episodes, pretest_at, tasks)
     elder = Elder(
         f"kind{kind}-{index}",
-        Prior.from_dict(teacher.export_prior()),
+        teacher.export_prior(),
         pre,
         pretest_at,
         profile(student, tasks),

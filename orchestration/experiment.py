@@ -184,8 +184,7 @@ def _ensure_student(
 
     prior = None
     if run.prior_from is not None:
-        # The client takes the prior as the dict export_prior returns (Prior.to_dict).
-        prior = out.run(run.prior_from).read_prior().to_dict()
+        prior = out.run(run.prior_from).read_prior()
     try:
         teacher.client.add_student(
             _classroom_id(spec),

@@ -56,7 +56,6 @@ from student_worker.kinds import make_learner
 from student_worker.learners import Learner, LearnerSpec, commit_dir, fresh_dir, readable_dir
 from student_worker.run_folder import RunFolder, write_json
 from student_worker.run_state import PendingTask, RunState
-from teacher_service.teachers.prior import Prior
 from teacher_service.threads import limit_threads
 
 __all__ = ["StageResult", "StudentWorker", "WorkerConfig"]
@@ -364,7 +363,7 @@ class _Loop:
         exported = self._retrying(
             lambda: self.client.export_prior(self.cfg.classroom_id, self.cfg.student_id)
         )
-        folder.write_prior(Prior.from_dict(exported))
+        folder.write_prior(exported)
         self.state.milestone_done = True
 
     def _finish(self, stop_at: int) -> None:

@@ -24,6 +24,7 @@ from teacher_service.models import (
     ReportAck,
     StudentInfo,
 )
+from teacher_service.teachers.prior import Prior
 
 R = TypeVar("R")
 
@@ -88,7 +89,7 @@ def add_student(
     seed: int,
     hyperparameters: dict[str, Any] | None,
     prior_from: str | None,
-    prior: dict[str, Any] | None,
+    prior: Prior | None,
 ) -> Unary[StudentInfo]:
     request = pb.AddStudentRequest(
         classroom_id=classroom_id,
@@ -102,6 +103,11 @@ def add_student(
     if prior_from is not None:
         request.prior.from_student = prior_from
     elif prior is not None:
+        if not isinstance(prior, Prior):
+            raise TypeError(
+                f"prior must be a Prior (export_prior() returns one; Prior.from_dict parses "
+                f"its JSON form), got {type(prior).__name__}"
+            )
         request.prior.uploaded.CopyFrom(convert.prior_to_proto(prior))
     return Unary("AddStudent", request, convert.student_from_proto)
 
@@ -149,7 +155,7 @@ def curriculum(classroom_id: str, student_id: str, recent: int) -> Unary[Curricu
     return Unary("GetCurriculumState", request, convert.curriculum_from_proto)
 
 
-def export_prior(classroom_id: str, student_id: str) -> Unary[dict[str, Any]]:
+def export_prior(classroom_id: str, student_id: str) -> Unary[Prior]:
     request = pb.ExportPriorRequest(classroom_id=classroom_id, student_id=student_id)
     return Unary("ExportPrior", request, convert.prior_from_proto)
 

@@ -49,6 +49,7 @@ from teacher_service.models import (
     StudentInfo,
 )
 from teacher_service.retry import retry
+from teacher_service.teachers.prior import Prior
 
 __all__ = ["AsyncEpisodeStream", "AsyncTeacherClient", "EpisodeStream", "TeacherClient"]
 
@@ -189,7 +190,7 @@ class TeacherClient:
         seed: int,
         hyperparameters: dict[str, Any] | None = None,
         prior_from: str | None = None,
-        prior: dict[str, Any] | None = None,
+        prior: Prior | None = None,
     ) -> StudentInfo:
         """Add a student; IN/AGAIN need ``prior_from`` (a student id) or ``prior``."""
         return self._run(
@@ -235,7 +236,7 @@ class TeacherClient:
     def curriculum(self, classroom_id: str, student_id: str, recent: int = 100) -> CurriculumView:
         return self._run(calls.curriculum(classroom_id, student_id, recent))
 
-    def export_prior(self, classroom_id: str, student_id: str) -> dict[str, Any]:
+    def export_prior(self, classroom_id: str, student_id: str) -> Prior:
         """The student's C_raw/R_raw prior, as ``teacher.export_prior()`` returns it."""
         return self._run(calls.export_prior(classroom_id, student_id))
 

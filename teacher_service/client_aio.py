@@ -39,6 +39,7 @@ from teacher_service.models import (
     StudentInfo,
 )
 from teacher_service.retry import retry_async
+from teacher_service.teachers.prior import Prior
 
 __all__ = ["AsyncEpisodeStream", "AsyncTeacherClient"]
 
@@ -135,7 +136,7 @@ class AsyncTeacherClient:
         seed: int,
         hyperparameters: dict[str, Any] | None = None,
         prior_from: str | None = None,
-        prior: dict[str, Any] | None = None,
+        prior: Prior | None = None,
     ) -> StudentInfo:
         """Add a student; IN/AGAIN need ``prior_from`` (a student id) or ``prior``."""
         return await self._run(
@@ -182,7 +183,7 @@ class AsyncTeacherClient:
     ) -> CurriculumView:
         return await self._run(calls.curriculum(classroom_id, student_id, recent))
 
-    async def export_prior(self, classroom_id: str, student_id: str) -> dict[str, Any]:
+    async def export_prior(self, classroom_id: str, student_id: str) -> Prior:
         """The student's C_raw/R_raw prior, as ``teacher.export_prior()`` returns it."""
         return await self._run(calls.export_prior(classroom_id, student_id))
 

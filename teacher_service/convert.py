@@ -23,7 +23,9 @@ from teacher_service.models import (
     TeacherSpec,
 )
 from teacher_service.teachers import CurriculumState, GaussianView
-from teacher_service.teachers.prior import PRIOR_FORMAT, PRIOR_VERSION
+from teacher_service.teachers.gaussians import ALPMixture
+from teacher_service.teachers.prior import Prior, PriorGMM
+from teacher_service.teachers.task_space import RewardRange, TaskSpace
 
 __all__ = [
     "classroom_from_proto",
@@ -167,27 +169,26 @@ def student_from_proto(message: pb.Student) -> StudentInfo:
 # -- priors ----------------------------------------------------------------------------------
 
 
-def prior_to_proto(prior: dict[str, Any]) -> pb.Prior:
-    space = prior["task_space"]
+def prior_to_proto(prior: Prior) -> pb.Prior:
     return pb.Prior(
-        task_space=pb.TaskSpace(low=space["low"], high=space["high"]),
-        reward_range=pb.RewardRange(low=prior["reward_range"][0], high=prior["reward_range"][1]),
-        episodes=int(prior["episodes"]),
+        task_space=pb.TaskSpace(low=prior.space.low.tolist(), high=prior.space.high.tolist()),
+        reward_range=pb.RewardRange(low=prior.reward_range.low, high=prior.reward_range.high),
+        episodes=prior.episodes,
         gmms=[
             pb.PriorGMM(
-                episode=int(g["episode"]),
-                reward_mean=float(g["reward_mean"]),
-                weights=np.asarray(g["weights"], dtype=np.float64).ravel().tolist(),
-                means=np.asarray(g["means"], dtype=np.float64).ravel().tolist(),
-                covariances=np.asarray(g["covariances"], dtype=np.float64).ravel().tolist(),
+                episode=g.episode,
+                reward_mean=g.reward_mean,
+                weights=g.mixture.weights.ravel().tolist(),
+                means=g.mixture.means.ravel().tolist(),
+                covariances=g.mixture.covariances.ravel().tolist(),
             )
-            for g in prior["gmms"]
+            for g in prior.gmms
         ],
     )
 
 
-def prior_from_proto(message: pb.Prior) -> dict[str, Any]:
-    """A prior message as the dict ``Prior.from_dict`` reads (shapes checked here)."""
+def prior_from_proto(message: pb.Prior) -> Prior:
+    """A prior message as a :class:`Prior` (shapes checked here, the rest by ``Prior``)."""
     dim = len(message.task_space.low)
     if dim == 0:
         raise ValueError("prior has no task space (task_space.low is empty)")
@@ -206,23 +207,15 @@ def prior_from_proto(message: pb.Prior) -> dict[str, Any]:
         values = [*g.weights, *g.means, *g.covariances, g.reward_mean]
         if not all(math.isfinite(v) for v in values):
             raise ValueError(f"prior GMM {t} holds non-finite numbers")
-        gmms.append(
-            {
-                "episode": int(g.episode),
-                "reward_mean": float(g.reward_mean),
-                "weights": list(g.weights),
-                "means": np.asarray(g.means).reshape(k, width).tolist(),
-                "covariances": np.asarray(g.covariances).reshape(k, width, width).tolist(),
-            }
+        mixture = ALPMixture(
+            np.array(g.weights, dtype=np.float64),
+            np.array(g.means, dtype=np.float64).reshape(k, width),
+            np.array(g.covariances, dtype=np.float64).reshape(k, width, width),
         )
-    return {
-        "format": PRIOR_FORMAT,
-        "version": PRIOR_VERSION,
-        "task_space": {"low": list(message.task_space.low), "high": list(message.task_space.high)},
-        "reward_range": [message.reward_range.low, message.reward_range.high],
-        "episodes": int(message.episodes),
-        "gmms": gmms,
-    }
+        gmms.append(PriorGMM(int(g.episode), mixture, float(g.reward_mean)))
+    space = TaskSpace.from_bounds(list(message.task_space.low), list(message.task_space.high))
+    reward_range = RewardRange.from_pair((message.reward_range.low, message.reward_range.high))
+    return Prior(space, reward_range, tuple(gmms), int(message.episodes))
 
 
 # -- tasks and reports ---------------------------------------------------------------------

@@ -49,6 +49,7 @@ from typing import Any
 import numpy as np
 
 from teacher_service.errors import StoreError
+from teacher_service.teachers.prior import Prior
 
 __all__ = [
     "ISSUE",
@@ -117,7 +118,7 @@ class StudentRow:
     classroom_id: str
     student_id: str
     spec: dict[str, Any]
-    prior: dict[str, Any] | None
+    prior: Prior | None
     damaged: str = ""
     """Why the stored row cannot be read (its spec or prior is not valid JSON, say):
     then ``spec`` is what could be read (maybe ``{}``) and ``prior`` None. The row is
@@ -442,7 +443,7 @@ class Store:
 
     @staticmethod
     def ops_put_student(row: StudentRow) -> list[Op]:
-        prior = None if row.prior is None else json.dumps(row.prior)
+        prior = None if row.prior is None else json.dumps(row.prior.to_dict())
         return [
             (
                 "INSERT INTO students VALUES (?, ?, ?, ?, ?)",
@@ -558,9 +559,7 @@ def _student_row(key: int, cid: str, sid: str, spec: Any, prior: Any) -> Student
             key, cid, sid, {}, None, f"its stored teacher spec is unreadable: {error}"
         )
     try:
-        prior_value = None if prior is None else json.loads(prior)
-        if prior_value is not None and not isinstance(prior_value, dict):
-            raise ValueError(f"a JSON {type(prior_value).__name__}, not an object")
+        prior_value = None if prior is None else Prior.from_dict(json.loads(prior))
     except (TypeError, ValueError) as error:
         return StudentRow(
             key, cid, sid, spec_value, None, f"its stored prior is unreadable: {error}"

@@ -26,6 +26,7 @@ from teacher_service.offload import RefitPool
 from teacher_service.registry.core import LoadStatus, Registry
 from teacher_service.registry.limits import Limits
 from teacher_service.store import Store
+from teacher_service.teachers.prior import Prior
 
 __all__ = ["BlockingRegistry"]
 
@@ -88,7 +89,7 @@ class BlockingRegistry:
         classroom_id: str,
         student_id: str,
         spec: TeacherSpec,
-        prior: dict[str, Any] | None = None,
+        prior: Prior | None = None,
         prior_from: str | None = None,
     ) -> StudentInfo:
         return self._call(
@@ -119,7 +120,7 @@ class BlockingRegistry:
     ) -> CurriculumView:
         return self._call(self.registry.curriculum(classroom_id, student_id, recent_limit))
 
-    def export_prior(self, classroom_id: str, student_id: str) -> dict[str, Any]:
+    def export_prior(self, classroom_id: str, student_id: str) -> Prior:
         return self._call(self.registry.export_prior(classroom_id, student_id))
 
     def close(self) -> None:

@@ -46,6 +46,7 @@ from teacher_service.registry.student import Student, new_teacher
 from teacher_service.registry.validation import check_id, check_seed, checked_classroom
 from teacher_service.store import Store, StudentRow
 from teacher_service.teachers import needs_prior
+from teacher_service.teachers.prior import Prior
 
 __all__ = ["BLOCKING_THREADS", "LoadStatus", "Registry", "Watch"]
 
@@ -208,7 +209,7 @@ class Registry:
         classroom_id: str,
         student_id: str,
         spec: TeacherSpec,
-        prior: dict[str, Any] | None = None,
+        prior: Prior | None = None,
         prior_from: str | None = None,
     ) -> StudentInfo:
         """Add a student; its prior is ``prior`` (uploaded) or ``prior_from``'s export."""
@@ -261,7 +262,7 @@ class Registry:
             self._students[classroom_id][student_id] = student
             return student.info()
 
-    async def _prior_of(self, classroom_id: str, student_id: str) -> dict[str, Any]:
+    async def _prior_of(self, classroom_id: str, student_id: str) -> Prior:
         source = await self.student(classroom_id, student_id)
         async with source.turn:
             try:
@@ -270,7 +271,7 @@ class Registry:
                 raise FailedPreconditionError(
                     f"student {student_id!r} has no prior to give: {error}"
                 ) from None
-        if not prior["gmms"]:
+        if not prior.gmms:
             raise FailedPreconditionError(
                 f"student {student_id!r} has fitted no GMM yet ({source.teacher.episodes} "
                 "episodes); its prior would be empty"
@@ -337,7 +338,7 @@ class Registry:
         async with student.turn:
             return student.view(recent_limit, self.limits.recent_kept)
 
-    async def export_prior(self, classroom_id: str, student_id: str) -> dict[str, Any]:
+    async def export_prior(self, classroom_id: str, student_id: str) -> Prior:
         student = await self.student(classroom_id, student_id)
         async with student.turn:
             try:

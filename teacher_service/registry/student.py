@@ -29,6 +29,7 @@ from teacher_service.registry.watchers import Watchers
 from teacher_service.store import Op, Store
 from teacher_service.teachers import Teacher, make_teacher, teacher_hyperparameters
 from teacher_service.teachers.gmm_fit import Fitter
+from teacher_service.teachers.prior import Prior
 
 __all__ = ["Student", "new_teacher"]
 
@@ -46,7 +47,7 @@ class Student:
         prior_origin: str,
         teacher: Teacher,
         recent_kept: int,
-        prior: dict[str, Any] | None = None,
+        prior: Prior | None = None,
         max_outstanding: int = Limits.max_outstanding_tasks,
     ) -> None:
         self.key = key
@@ -214,7 +215,7 @@ class Student:
 def new_teacher(
     classroom: ClassroomSpec,
     spec: TeacherSpec,
-    prior: dict[str, Any] | None,
+    prior: Prior | None,
     fitter: Fitter | None = None,
 ) -> Teacher:
     """The teacher ``spec`` describes on ``classroom``'s task space (ValueError if bad)."""

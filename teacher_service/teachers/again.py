@@ -42,6 +42,7 @@ from teacher_service.teachers.niches import (
     load_niches,
     upgrade_in_hyperparameters,
 )
+from teacher_service.teachers.prior import Prior
 from teacher_service.teachers.task_space import PAPER_REWARD_RANGE
 
 __all__ = ["AGAINPoolTeacher", "AGAINRewardTeacher", "AGAINTeacher", "AGAINTimeTeacher"]
@@ -60,7 +61,7 @@ class AGAINTeacher(Teacher):
         high: Sequence[float] | np.ndarray,
         seed: int,
         reward_range: Sequence[float] = PAPER_REWARD_RANGE,
-        prior: dict[str, Any] | None = None,
+        prior: Prior | None = None,
         rho_low: float = 0.02,
         delta_lp: float = 0.1,
         update_rate: int = 250,
@@ -194,7 +195,7 @@ class AGAINTeacher(Teacher):
             extra["in_stopped"] = 1.0 if self.in_stopped else 0.0
         return extra
 
-    def export_prior(self) -> dict[str, Any]:
+    def export_prior(self) -> Prior:
         """The live ALP-GMM's C_raw/R_raw: a second run can seed a third."""
         return self.alp_gmm.export_prior()
 
@@ -280,7 +281,7 @@ class AGAINRewardTeacher(AGAINTeacher):
         high: Sequence[float] | np.ndarray,
         seed: int,
         reward_range: Sequence[float] = PAPER_REWARD_RANGE,
-        prior: dict[str, Any] | None = None,
+        prior: Prior | None = None,
         rho_low: float = 0.02,
         delta_lp: float = 0.1,
         update_rate: int = 250,

@@ -174,8 +174,8 @@ class ALPGMMTeacher(Teacher):
             gaussians=() if mixture is None else gaussian_views(mixture),
         )
 
-    def export_prior(self) -> dict[str, Any]:
-        """C_raw (every fitted GMM) and R_raw (AGAIN appendix B) as a versioned dict.
+    def export_prior(self) -> Prior:
+        """C_raw (every fitted GMM) and R_raw (AGAIN appendix B).
 
         R_raw[t] is the mean normalised return of the last 50 episodes reported while
         GMM t was the current one; for a GMM fitted at the very end of the run (no
@@ -189,7 +189,7 @@ class ALPGMMTeacher(Teacher):
             if end == episode:
                 start = max(0, end - PRIOR_REWARD_WINDOW)
             gmms.append(PriorGMM(episode, mixture, float(np.mean(rewards[start:end]))))
-        return Prior(self.space, self.reward_range, tuple(gmms), self.episodes).to_dict()
+        return Prior(self.space, self.reward_range, tuple(gmms), self.episodes)
 
     def hyperparameters(self) -> dict[str, Any]:
         return {

@@ -17,6 +17,7 @@ from typing import Any, ClassVar
 
 import numpy as np
 
+from teacher_service.teachers.prior import Prior
 from teacher_service.teachers.task_space import PAPER_REWARD_RANGE, RewardRange, TaskSpace
 
 __all__ = ["STATE_FORMAT", "STATE_VERSION", "CurriculumState", "GaussianView", "Teacher"]
@@ -107,7 +108,7 @@ class Teacher(ABC):
     def curriculum_state(self) -> CurriculumState:
         """The current curriculum: mixture, counts, IN index."""
 
-    def export_prior(self) -> dict[str, Any]:
+    def export_prior(self) -> Prior:
         """The C_raw/R_raw prior of this run, for IN/AGAIN (ALP-GMM-based teachers only)."""
         raise ValueError(
             f"teacher {self.name!r} fits no GMMs, so it has no prior to export; "

@@ -60,6 +60,7 @@ from teacher_service.teachers.classroom import (
     select_elder,
 )
 from teacher_service.teachers.gaussians import ALPMixture
+from teacher_service.teachers.prior import Prior
 
 __all__ = ["REFRESH_EVERY", "REFRESH_WINDOW", "ClassroomAGAINTeacher", "PretestOutcome"]
 
@@ -430,7 +431,7 @@ class ClassroomAGAINTeacher(Teacher):
             high=self.space.high,
             seed=seed,
             reward_range=self.reward_range.to_list(),
-            prior=elder.prior.to_dict(),
+            prior=elder.prior,
             rho_low=self.rho_low,
             delta_lp=self.delta_lp,
             reward_window=self.reward_window,
@@ -506,7 +507,7 @@ class ClassroomAGAINTeacher(Teacher):
             extra=extra,
         )
 
-    def export_prior(self) -> dict[str, Any]:
+    def export_prior(self) -> Prior:
         """The ALP-GMM's C_raw/R_raw over both phases: this student can become an elder."""
         return self.alp_gmm.export_prior()
 

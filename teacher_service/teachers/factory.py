@@ -15,6 +15,7 @@ from teacher_service.teachers.classroom_again import ClassroomAGAINTeacher
 from teacher_service.teachers.hyperparameters import check_hyperparameters
 from teacher_service.teachers.niches import INPoolTeacher, INRewardTeacher, INTimeTeacher
 from teacher_service.teachers.oracle import OracleTeacher
+from teacher_service.teachers.prior import Prior
 from teacher_service.teachers.random_teacher import RandomTeacher
 from teacher_service.teachers.task_space import PAPER_REWARD_RANGE
 
@@ -98,7 +99,7 @@ def make_teacher(
     high: Sequence[float] | np.ndarray,
     seed: int,
     reward_range: Sequence[float] = PAPER_REWARD_RANGE,
-    prior: dict[str, Any] | None = None,
+    prior: Prior | None = None,
     classroom: Sequence[Any] | None = None,
     **hyperparameters: Any,
 ) -> Teacher:

@@ -177,17 +177,21 @@ def _fingerprint(niches: Niches) -> str:
     return digest.hexdigest()[:16]
 
 
-def load_niches(prior: object, teacher: Teacher, delta_lp: float) -> Niches:
-    """Validate ``prior`` against the teacher's task space and filter it into C and R."""
+def load_niches(prior: Prior | None, teacher: Teacher, delta_lp: float) -> Niches:
+    """Check ``prior`` against the teacher's task space and filter it into C and R."""
     if prior is None:
         raise ValueError(
             f"teacher {teacher.name!r} needs a prior: pass prior=<the first run's export_prior()>"
         )
+    if not isinstance(prior, Prior):
+        raise ValueError(
+            f"teacher {teacher.name!r} takes its prior as a Prior (export_prior() returns "
+            f"one; Prior.from_dict parses its JSON form), got {type(prior).__name__}"
+        )
     if not 0.0 <= float(delta_lp) <= 1.0:
         raise ValueError(f"delta_lp must be in [0, 1] (normalised LP), got {delta_lp}")
-    parsed = Prior.from_dict(prior)
-    parsed.check_compatible(teacher.space, teacher.reward_range)
-    return parsed.niches(float(delta_lp))
+    prior.check_compatible(teacher.space, teacher.reward_range)
+    return prior.niches(float(delta_lp))
 
 
 class InferredNichesTeacher(Teacher):
@@ -201,7 +205,7 @@ class InferredNichesTeacher(Teacher):
         high: Sequence[float] | np.ndarray,
         seed: int,
         reward_range: Sequence[float] = PAPER_REWARD_RANGE,
-        prior: dict[str, Any] | None = None,
+        prior: Prior | None = None,
         delta_lp: float = 0.1,
         update_rate: int = 250,
         reward_window: int = 10,
@@ -286,7 +290,7 @@ class INRewardTeacher(InferredNichesTeacher):
         high: Sequence[float] | np.ndarray,
         seed: int,
         reward_range: Sequence[float] = PAPER_REWARD_RANGE,
-        prior: dict[str, Any] | None = None,
+        prior: Prior | None = None,
         delta_lp: float = 0.1,
         update_rate: int = 250,
         reward_window: int = 10,

@@ -6,8 +6,11 @@ both raw lists: the delta_LP filter that turns them into C and R belongs to the 
 teacher reading the prior (:meth:`Prior.niches`), so one exported prior can be re-used
 with another threshold.
 
-``Prior.to_dict`` is a versioned, JSON-able dict (lists of floats): it is what
-``export_prior`` returns and what IN/AGAIN teachers accept.
+A :class:`Prior` is what ``export_prior`` returns and what IN/AGAIN teachers, the
+registry and the clients take; a built one is always valid (checked on construction).
+``Prior.to_dict`` / ``Prior.from_dict`` are its versioned, JSON-able form (lists of
+floats), used only where a prior is written as JSON: a run folder's ``prior.json``, the
+service's database, a teacher state.
 """
 
 from __future__ import annotations
@@ -62,6 +65,16 @@ class Prior:
     gmms: tuple[PriorGMM, ...]
     episodes: int
 
+    def __post_init__(self) -> None:
+        for t, gmm in enumerate(self.gmms):
+            if gmm.mixture.task_dim != self.space.dim:
+                raise ValueError(
+                    f"GMM {t} has {gmm.mixture.task_dim} task dimensions, "
+                    f"the prior's task space has {self.space.dim}"
+                )
+            if not math.isfinite(gmm.reward_mean):
+                raise ValueError(f"GMM {t} has a non-finite reward_mean")
+
     def niches(self, delta_lp: float) -> Niches:
         """Keep Gaussians with LP_kt above ``delta_lp``; drop GMMs left empty."""
         kept, thresholds = [], []
@@ -100,7 +113,9 @@ class Prior:
     def from_dict(cls, data: object) -> Prior:
         """Parse and validate an exported prior; every problem is a named ``ValueError``."""
         if not isinstance(data, dict):
-            raise ValueError(f"prior must be a dict from export_prior(), got {type(data).__name__}")
+            raise ValueError(
+                f"a prior's JSON form must be a dict (Prior.to_dict()), got {type(data).__name__}"
+            )
         if data.get("format") != PRIOR_FORMAT or data.get("version") != PRIOR_VERSION:
             raise ValueError(
                 f"not a prior of format {PRIOR_FORMAT!r} version {PRIOR_VERSION}: got "
@@ -110,16 +125,9 @@ class Prior:
             space = TaskSpace.from_bounds(data["task_space"]["low"], data["task_space"]["high"])
             reward_range = RewardRange.from_pair(data["reward_range"])
             gmms = []
-            for t, entry in enumerate(data["gmms"]):
+            for entry in data["gmms"]:
                 mixture = ALPMixture(entry["weights"], entry["means"], entry["covariances"])
-                if mixture.task_dim != space.dim:
-                    raise ValueError(
-                        f"GMM {t} has {mixture.task_dim} task dimensions, "
-                        f"the prior's task space has {space.dim}"
-                    )
                 reward_mean = float(entry["reward_mean"])
-                if not math.isfinite(reward_mean):
-                    raise ValueError(f"GMM {t} has a non-finite reward_mean")
                 gmms.append(PriorGMM(int(entry["episode"]), mixture, reward_mean))
             episodes = int(data["episodes"])
         except KeyError as missing:

@@ -135,8 +135,8 @@ def test_first_run_milestone_keeps_the_half_learner_and_the_prior(service, port,
     client.add_student("toy", "first", "alp-gmm", seed=3, hyperparameters={"fit_rate": 100})
     config = _config(tmp_path, port, "first", 600, milestone_at=300)
     StudentWorker(1, False).run(config, 300)
-    prior = json.loads(RunFolder(tmp_path / "first").prior.read_text())
-    assert prior["episodes"] == 300 and len(prior["gmms"]) == 3  # fits at 100, 200, 300
+    prior = RunFolder(tmp_path / "first").read_prior()
+    assert prior.episodes == 300 and len(prior.gmms) == 3  # fits at 100, 200, 300
     half = _competence(tmp_path / "first")
     # Continue to the end; the half checkpoint stays what it was at 300 episodes.
     StudentWorker(1, False).run(config, 600)

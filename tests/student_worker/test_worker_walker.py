@@ -71,9 +71,7 @@ def test_walker_run_crash_resume_and_fine_tune(service, tmp_path):
     assert RunFolder(tmp_path / "first").read_metrics()[-1]["used"] == result.used
 
     # Fine-tune: the second run's networks start as the first run's at K/2.
-    import json
-
-    prior = json.loads(RunFolder(tmp_path / "first").prior.read_text())
+    prior = RunFolder(tmp_path / "first").read_prior()
     client.add_student("walker", "second", "again-t", seed=2, prior=prior)
     second = _config(
         tmp_path, port, "second", 400, init_from=str(RunFolder(tmp_path / "first").half)

@@ -9,7 +9,7 @@ import numpy as np
 import pytest
 
 from student_worker.toy import ToyStudent
-from teacher_service.teachers import CurriculumState, Teacher, make_teacher
+from teacher_service.teachers import CurriculumState, Prior, Teacher, make_teacher
 
 LOW, HIGH = [0.0, 0.0], [3.0, 6.0]
 TOY_REWARDS = (0.0, 1.0)
@@ -17,11 +17,11 @@ TOY_REWARDS = (0.0, 1.0)
 
 def handmade_prior(
     thresholds: list[float], reward_range: tuple[float, float] = TOY_REWARDS
-) -> dict[str, Any]:
+) -> Prior:
     """A prior whose C is one Gaussian (ALP 0.5, near (1, 3)) per entry of ``thresholds``
     (its R), so that tests control IN-R's thresholds exactly."""
     from teacher_service.teachers.gaussians import ALPMixture
-    from teacher_service.teachers.prior import Prior, PriorGMM
+    from teacher_service.teachers.prior import PriorGMM
     from teacher_service.teachers.task_space import RewardRange, TaskSpace
 
     gmms = tuple(
@@ -37,7 +37,7 @@ def handmade_prior(
         for t, threshold in enumerate(thresholds)
     )
     space = TaskSpace.from_bounds(LOW, HIGH)
-    return Prior(space, RewardRange.from_pair(reward_range), gmms, 250 * len(gmms)).to_dict()
+    return Prior(space, RewardRange.from_pair(reward_range), gmms, 250 * len(gmms))
 
 
 def same_state(a: CurriculumState, b: CurriculumState) -> bool:

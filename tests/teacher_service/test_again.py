@@ -4,7 +4,7 @@ import numpy as np
 import pytest
 
 from student_worker.toy import ToyStudent
-from teacher_service.teachers import AGAINTeacher, Prior, decode_state, encode_state, make_teacher
+from teacher_service.teachers import AGAINTeacher, decode_state, encode_state, make_teacher
 from teacher_service.teachers.factory import BEFORE_REFERENCE_CHECK
 from tests.teacher_service.conftest import (
     HIGH,
@@ -73,7 +73,7 @@ def test_again_r_window_counts_only_in_tasks(prior):
 def test_again_exports_the_live_prior(prior):
     teacher = new_again("again-r", prior)
     drive(teacher, ToyStudent(LOW, HIGH, seed=3), 500)
-    exported = Prior.from_dict(teacher.export_prior())
+    exported = teacher.export_prior()
     assert len(exported.gmms) == 2
 
 

@@ -164,7 +164,7 @@ def test_clipping_keeps_wide_gaussians_inside_the_box():
 
 def test_export_prior_is_versioned_json_with_r_raw(first_run):
     teacher, prior = first_run
-    decoded = json.loads(json.dumps(prior))
+    decoded = json.loads(json.dumps(prior.to_dict()))
     assert decoded["format"] == "classroom.prior" and decoded["version"] == 1
     assert decoded["task_space"] == {"low": LOW, "high": HIGH}
     assert len(decoded["gmms"]) == teacher.fit_count == 12

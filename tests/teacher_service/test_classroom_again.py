@@ -10,7 +10,6 @@ import pytest
 from student_worker.toy import ToyStudent, ToyStudentConfig
 from teacher_service.teachers import (
     Elder,
-    Prior,
     decode_state,
     encode_state,
     make_teacher,
@@ -29,7 +28,7 @@ PRETRAIN = 300
 
 def elder(name, pretest, final, prior=None, episode=PRETRAIN):
     prior = prior or handmade_prior([0.2, 0.4, 0.6])
-    return Elder(name, Prior.from_dict(prior), np.asarray(pretest, float), episode, final)
+    return Elder(name, prior, np.asarray(pretest, float), episode, final)
 
 
 def classroom():
@@ -350,11 +349,7 @@ def test_a_classroom_of_the_same_kind_helps_a_rotated_toy_student():
                 pre = profile(student)
             task = teacher.sample_task()
             teacher.update(task, student.episode(task))
-        elders.append(
-            Elder(
-                f"e{seed}", Prior.from_dict(teacher.export_prior()), pre, pretrain, profile(student)
-            )
-        )
+        elders.append(Elder(f"e{seed}", teacher.export_prior(), pre, pretrain, profile(student)))
     gains = []
     for seed in (20, 21):
         scores = []

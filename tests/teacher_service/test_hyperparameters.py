@@ -2,13 +2,12 @@
 
 from __future__ import annotations
 
-import copy
 import math
 
 import numpy as np
 import pytest
 
-from teacher_service.teachers import make_teacher
+from teacher_service.teachers import Prior, make_teacher
 from teacher_service.teachers.factory import TEACHER_NAMES, teacher_hyperparameters
 from teacher_service.teachers.hyperparameters import HYPERPARAMETERS, check_hyperparameters
 
@@ -20,14 +19,14 @@ def _build(name: str, **hyperparameters: object) -> object:
     return make_teacher(name, LOW, HIGH, 1, (0.0, 1.0), prior=prior, **hyperparameters)
 
 
-def _prior() -> dict:
+def _prior() -> Prior:
     teacher = make_teacher("alp-gmm", LOW, HIGH, 3, (0.0, 1.0), fit_rate=50)
     rng = np.random.default_rng(0)
     for _ in range(120):
         task = teacher.sample_task()
         teacher.update(task, float(rng.random()))
     prior = teacher.export_prior()
-    assert prior["gmms"], "the prior used by these tests must hold GMMs"
+    assert prior.gmms, "the prior used by these tests must hold GMMs"
     return prior
 
 
@@ -116,8 +115,9 @@ def test_a_task_box_whose_width_overflows_is_refused() -> None:
     ],
 )
 def test_priors_with_broken_gaussians_are_refused(damage: object, expected: str) -> None:
-    prior = copy.deepcopy(_prior())
-    damage(prior["gmms"][0])  # type: ignore[operator]
-    for name in ("in-r", "again-r"):
-        with pytest.raises(ValueError, match=expected):
-            make_teacher(name, LOW, HIGH, 1, (0.0, 1.0), prior=prior)
+    # Broken numbers can only come in through a prior's JSON form, which Prior.from_dict
+    # parses once: a Prior is valid by construction.
+    data = _prior().to_dict()
+    damage(data["gmms"][0])  # type: ignore[operator]
+    with pytest.raises(ValueError, match=expected):
+        Prior.from_dict(data)

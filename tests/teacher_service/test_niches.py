@@ -11,7 +11,7 @@ from tests.teacher_service.conftest import HIGH, LOW, TOY_REWARDS, drive, handma
 
 
 def test_delta_lp_filter_builds_c_and_r(prior):
-    parsed = Prior.from_dict(prior)
+    parsed = prior
     niches = parsed.niches(0.1)
     expected_c = [g for g in parsed.gmms if np.any(g.mixture.alp > 0.1)]
     assert len(niches) == len(expected_c) > 0
@@ -26,7 +26,7 @@ def test_delta_lp_filter_builds_c_and_r(prior):
 
 def test_in_p_pools_every_niche(prior):
     teacher = make_teacher("in-p", LOW, HIGH, 2, TOY_REWARDS, prior=prior)
-    niches = Prior.from_dict(prior).niches(0.1)
+    niches = prior.niches(0.1)
     state = teacher.curriculum_state()
     assert len(state.gaussians) == sum(g.size for g in niches.gmms)
     assert state.random_ratio == 0.0 and state.fit_count == 0
@@ -45,7 +45,7 @@ def test_in_t_steps_through_c_every_update_rate(prior):
 
 def test_in_r_advances_when_window_mean_exceeds_threshold(prior):
     teacher = make_teacher("in-r", LOW, HIGH, 2, TOY_REWARDS, prior=prior, reward_window=10)
-    threshold = Prior.from_dict(prior).niches(0.1).thresholds[0]
+    threshold = prior.niches(0.1).thresholds[0]
     below = threshold - 0.05
     for _ in range(30):  # the window fills but its mean stays below R[0]
         teacher.update(teacher.sample_task(), below)
@@ -60,7 +60,7 @@ def test_in_r_advances_when_window_mean_exceeds_threshold(prior):
     state = teacher.curriculum_state()
     assert state.in_index == 1
     assert state.extra["window_size"] == 0  # cleared on advance
-    assert state.extra["threshold"] == Prior.from_dict(prior).niches(0.1).thresholds[1]
+    assert state.extra["threshold"] == prior.niches(0.1).thresholds[1]
 
 
 def test_in_r_window_of_10_advances_only_strictly_above_the_threshold():
@@ -123,18 +123,23 @@ def test_in_teachers_need_a_compatible_prior(prior):
 
 
 def test_malformed_priors_are_named(prior):
-    broken = copy.deepcopy(prior)
+    # A prior's JSON form is parsed once, by Prior.from_dict; teachers take only a Prior.
+    data = prior.to_dict()
+    broken = copy.deepcopy(data)
     del broken["gmms"][0]["means"]
     with pytest.raises(ValueError, match="missing the field 'means'"):
-        make_teacher("in-p", LOW, HIGH, 1, TOY_REWARDS, prior=broken)
+        Prior.from_dict(broken)
     with pytest.raises(ValueError, match="version"):
-        make_teacher("in-p", LOW, HIGH, 1, TOY_REWARDS, prior={**prior, "version": 99})
-    wrong_dim = copy.deepcopy(prior)
+        Prior.from_dict({**data, "version": 99})
+    wrong_dim = copy.deepcopy(data)
     wrong_dim["gmms"][0]["means"] = [[0.0, 0.0, 0.0, 0.0]] * len(wrong_dim["gmms"][0]["weights"])
     with pytest.raises(ValueError, match="shape"):
-        make_teacher("in-p", LOW, HIGH, 1, TOY_REWARDS, prior=wrong_dim)
+        Prior.from_dict(wrong_dim)
     with pytest.raises(ValueError, match="must be a dict"):
-        make_teacher("in-p", LOW, HIGH, 1, TOY_REWARDS, prior="prior.json")
+        Prior.from_dict("prior.json")
+    for not_a_prior in ("prior.json", data):
+        with pytest.raises(ValueError, match="takes its prior as a Prior"):
+            make_teacher("in-p", LOW, HIGH, 1, TOY_REWARDS, prior=not_a_prior)
 
 
 def test_empty_expert_curriculum_falls_back_to_uniform(prior):

@@ -104,12 +104,14 @@ def test_priors_from_a_student_and_uploaded(service: tuple[TeacherServer, Teache
         for _ in range(60):
             task = stream.report(task.task_id, reward_of(task.values))
     prior = client.export_prior("room", "first")
-    assert len(prior["gmms"]) == 3
+    assert len(prior.gmms) == 3
     local = make_teacher("alp-gmm", [0, 0], [3, 6], seed=3, reward_range=(0, 1), **FAST)
     for _ in range(60):
         t = local.sample_task()
         local.update(t, reward_of(t))
-    assert prior == local.export_prior()  # the typed Prior message round-trips exactly
+    assert prior.to_dict() == local.export_prior().to_dict()  # the message round-trips exactly
+    with pytest.raises(TypeError, match="prior must be a Prior"):  # its JSON form is not one
+        client.add_student("room", "bad", "again-r", seed=4, prior=prior.to_dict())  # type: ignore[arg-type]
     a = client.add_student("room", "in", "in-p", seed=4, prior_from="first")
     b = client.add_student("room", "again", "again-r", seed=4, prior=prior)
     assert (a.prior_origin, b.prior_origin) == ("student:first", "uploaded")

@@ -20,9 +20,9 @@ FAST = {"update_rate": 100, "reward_window": 20}  # IN advances within a short t
 
 def classroom_of(prior):
     """Two elders on ``prior``, with a 2 x 2 pre-test grid, for the generic tests."""
-    from teacher_service.teachers import Elder, Prior
+    from teacher_service.teachers import Elder
 
-    parsed = Prior.from_dict(prior)
+    parsed = prior
     return [
         Elder(f"elder-{i}", parsed, np.full(4, 0.1 * i), 200, np.full(4, 0.5 + 0.1 * i))
         for i in range(2)
