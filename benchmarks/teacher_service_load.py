@@ -129,15 +129,18 @@ def serve_command(db: Path, *extra: str) -> list[str]:
     return [*cli, "--db", str(db), "--address", "127.0.0.1:0", *extra]
 
 
-def start_server(args: list[str]) -> tuple[subprocess.Popen[str], str]:
+def start_server(args: list[str], root: Path = ROOT) -> tuple[subprocess.Popen[str], str]:
+    """Start ``args`` (a ``classroom serve``) in the checkout ``root``, with its code first
+    on the path; its address once it serves."""
+    env = None if root == ROOT else {**os.environ, "PYTHONPATH": str(root)}
     process = subprocess.Popen(
-        args, cwd=ROOT, stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True
+        args, cwd=root, env=env, stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True
     )
     assert process.stdout is not None
     line = process.stdout.readline()
     if not line.startswith("serving on "):
         process.kill()
-        raise RuntimeError(f"server did not start: {line!r}")
+        raise RuntimeError(f"the server of {root} did not start: {line!r}")
     return process, line.split()[2]
 
 

@@ -22,7 +22,6 @@ from __future__ import annotations
 import argparse
 import os
 import statistics
-import subprocess
 import sys
 import tempfile
 from pathlib import Path
@@ -38,21 +37,6 @@ SHAPE = (64, 2, 50, 300, 250)
 """students, client processes, warm-up episodes, timed episodes, stagger (fit_rate)."""
 
 
-def start_server_of(root: Path, db: Path) -> tuple[subprocess.Popen[str], str]:
-    """``classroom serve`` of the checkout at ``root`` (its code, this interpreter)."""
-    args = bench.serve_command(db, "--refit-workers", "1")
-    env = {**os.environ, "PYTHONPATH": str(root)}
-    process = subprocess.Popen(
-        args, cwd=root, env=env, stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True
-    )
-    assert process.stdout is not None
-    line = process.stdout.readline()
-    if not line.startswith("serving on "):
-        process.kill()
-        raise RuntimeError(f"the server of {root} did not start: {line!r}")
-    return process, line.split()[2]
-
-
 def own_cpu_s(pid: int) -> float:
     """CPU seconds of process ``pid`` alone (its threads, not its children)."""
     fields = Path(f"/proc/{pid}/stat").read_text().rsplit(")", 1)[1].split()
@@ -63,7 +47,7 @@ def run_teacher(root: Path) -> dict[str, float]:
     """The load against one checkout's server; ``refit_share`` is the part of the server's
     CPU spent in its refit worker process (GMM fits), over the whole run."""
     db = Path(tempfile.mkdtemp()) / "load.db"
-    server, address = start_server_of(root, db)
+    server, address = bench.start_server(bench.serve_command(db, "--refit-workers", "1"), root)
     try:
         bench.setup_classroom(address, SHAPE[0], "alp-gmm")
         tree0, own0 = bench.process_tree_cpu_s(server.pid), own_cpu_s(server.pid)
