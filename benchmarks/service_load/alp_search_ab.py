@@ -17,6 +17,10 @@ from types import ModuleType
 import numpy as np
 
 THIS = Path(__file__).resolve().parents[2]
+sys.path.insert(0, str(THIS))
+
+from student_worker.hardware import describe  # noqa: E402
+
 MODULE = "teacher_service/teachers/alp.py"
 
 
@@ -39,6 +43,7 @@ def cpu_us_per_report(module: ModuleType, tasks: np.ndarray, rewards: np.ndarray
 
 
 def main() -> None:
+    print(describe())
     modules = {"other": load(Path(sys.argv[1]) / MODULE, "alp_other")}
     modules["this"] = load(THIS / MODULE, "alp_this")
     rng = np.random.default_rng(0)
