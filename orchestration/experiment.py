@@ -189,8 +189,7 @@ def _ensure_student(
 
     prior = None
     if run.prior_from is not None:
-        # The client takes the prior as the dict export_prior returns (Prior.to_dict).
-        prior = out.run(run.prior_from).read_prior().to_dict()
+        prior = out.run(run.prior_from).read_prior()
     study, plan, from_pool = spec.classroom, None, None
     if study is not None and (run.elder or run.condition.is_classroom):
         # Elders join the pool with their final assessment; a classroom-again student's

@@ -28,6 +28,7 @@ from teacher_service.models import (
     ReportAck,
     StudentInfo,
 )
+from teacher_service.teachers.prior import Prior
 
 R = TypeVar("R")
 
@@ -92,7 +93,7 @@ def add_student(
     seed: int,
     hyperparameters: dict[str, Any] | None,
     prior_from: str | None,
-    prior: dict[str, Any] | None,
+    prior: Prior | None,
     from_pool: Sequence[str] | None = None,
     assessments: AssessmentPlan | None = None,
 ) -> Unary[StudentInfo]:
@@ -108,6 +109,11 @@ def add_student(
     if prior_from is not None:
         request.prior.from_student = prior_from
     elif prior is not None:
+        if not isinstance(prior, Prior):
+            raise TypeError(
+                f"prior must be a Prior (export_prior() returns one; Prior.from_dict parses "
+                f"its JSON form), got {type(prior).__name__}"
+            )
         request.prior.uploaded.CopyFrom(convert.prior_to_proto(prior))
     elif from_pool is not None:
         request.prior.classroom.kinds.extend(from_pool)
@@ -159,7 +165,7 @@ def curriculum(classroom_id: str, student_id: str, recent: int) -> Unary[Curricu
     return Unary("GetCurriculumState", request, convert.curriculum_from_proto)
 
 
-def export_prior(classroom_id: str, student_id: str) -> Unary[dict[str, Any]]:
+def export_prior(classroom_id: str, student_id: str) -> Unary[Prior]:
     request = pb.ExportPriorRequest(classroom_id=classroom_id, student_id=student_id)
     return Unary("ExportPrior", request, convert.prior_from_proto)
 

@@ -43,6 +43,7 @@ from teacher_service.models import (
     StudentInfo,
 )
 from teacher_service.retry import retry_async
+from teacher_service.teachers.prior import Prior
 
 __all__ = ["AsyncEpisodeStream", "AsyncTeacherClient"]
 
@@ -139,7 +140,7 @@ class AsyncTeacherClient:
         seed: int,
         hyperparameters: dict[str, Any] | None = None,
         prior_from: str | None = None,
-        prior: dict[str, Any] | None = None,
+        prior: Prior | None = None,
         from_pool: Sequence[str] | None = None,
         assessments: AssessmentPlan | None = None,
     ) -> StudentInfo:
@@ -227,7 +228,7 @@ class AsyncTeacherClient:
     ) -> CurriculumView:
         return await self._run(calls.curriculum(classroom_id, student_id, recent))
 
-    async def export_prior(self, classroom_id: str, student_id: str) -> dict[str, Any]:
+    async def export_prior(self, classroom_id: str, student_id: str) -> Prior:
         """The student's C_raw/R_raw prior, as ``teacher.export_prior()`` returns it."""
         return await self._run(calls.export_prior(classroom_id, student_id))
 

@@ -54,6 +54,7 @@ from typing import Any
 import numpy as np
 
 from teacher_service.errors import StoreError
+from teacher_service.teachers.classroom import StoredPrior, stored_prior_from_dict
 
 __all__ = [
     "ASSESS",
@@ -139,7 +140,7 @@ class StudentRow:
     classroom_id: str
     student_id: str
     spec: dict[str, Any]
-    prior: dict[str, Any] | None
+    prior: StoredPrior | None
     damaged: str = ""
     """Why the stored row cannot be read (its spec or prior is not valid JSON, say):
     then ``spec`` is what could be read (maybe ``{}``) and ``prior`` None. The row is
@@ -470,7 +471,7 @@ class Store:
 
     @staticmethod
     def ops_put_student(row: StudentRow) -> list[Op]:
-        prior = None if row.prior is None else json.dumps(row.prior)
+        prior = None if row.prior is None else json.dumps(row.prior.to_dict())
         return [
             (
                 "INSERT INTO students VALUES (?, ?, ?, ?, ?)",
@@ -628,9 +629,7 @@ def _student_row(key: int, cid: str, sid: str, spec: Any, prior: Any) -> Student
             key, cid, sid, {}, None, f"its stored teacher spec is unreadable: {error}"
         )
     try:
-        prior_value = None if prior is None else json.loads(prior)
-        if prior_value is not None and not isinstance(prior_value, dict):
-            raise ValueError(f"a JSON {type(prior_value).__name__}, not an object")
+        prior_value = None if prior is None else stored_prior_from_dict(json.loads(prior))
     except (TypeError, ValueError) as error:
         return StudentRow(
             key, cid, sid, spec_value, None, f"its stored prior is unreadable: {error}"

@@ -57,6 +57,8 @@ from teacher_service.registry.validation import (
 )
 from teacher_service.store import Store, StudentRow
 from teacher_service.teachers import needs_classroom, needs_prior, teacher_hyperparameters
+from teacher_service.teachers.classroom import StoredPrior
+from teacher_service.teachers.prior import Prior
 
 __all__ = ["BLOCKING_THREADS", "LoadStatus", "Registry", "Watch"]
 
@@ -224,7 +226,7 @@ class Registry:
         classroom_id: str,
         student_id: str,
         spec: TeacherSpec,
-        prior: dict[str, Any] | None = None,
+        prior: Prior | None = None,
         prior_from: str | None = None,
         from_pool: Sequence[str] | None = None,
         assessments: AssessmentPlan | None = None,
@@ -243,8 +245,9 @@ class Registry:
                 "the classroom's pool"
             )
         origin = ""
+        stored_prior: StoredPrior | None = prior
         if prior_from is not None:
-            prior = await self._prior_of(classroom_id, prior_from)
+            stored_prior = prior = await self._prior_of(classroom_id, prior_from)
             origin = f"student:{prior_from}"
         elif prior is not None:
             origin = "uploaded"
@@ -261,7 +264,7 @@ class Registry:
                     "elders: add it with the classroom's pool as its prior source"
                 )
             plan = self._classroom_plan(spec, assessments)
-            prior = self.pools.frozen_for(classroom_id, from_pool, plan.pretrain_episodes)
+            stored_prior = self.pools.frozen_for(classroom_id, from_pool, plan.pretrain_episodes)
             kinds = ",".join(sorted(set(from_pool)))
             origin = f"classroom:{kinds}" if kinds else "classroom"
         elif from_pool is not None:
@@ -271,7 +274,7 @@ class Registry:
             )
         if plan is not None:
             checked_plan(plan, classroom)
-        teacher = new_teacher(classroom, spec, prior, self._fitter)
+        teacher = new_teacher(classroom, spec, stored_prior, self._fitter)
         if plan is not None and plan.join_pool:
             try:
                 teacher.export_prior()
@@ -299,11 +302,18 @@ class Registry:
                 "prior_origin": origin,
                 **({} if plan is None else {"assessments": plan.to_stored()}),
             }
-            row = StudentRow(key, classroom_id, student_id, stored, prior)
+            row = StudentRow(key, classroom_id, student_id, stored, stored_prior)
             await self.durability.committed(self.durability.queue(Store.ops_put_student(row)))
             self._next_key += 1
             student = Student(
-                key, classroom, student_id, spec, origin, teacher, self.limits.recent_kept, prior
+                key,
+                classroom,
+                student_id,
+                spec,
+                origin,
+                teacher,
+                self.limits.recent_kept,
+                stored_prior,
             )
             student.max_outstanding = self.limits.max_outstanding_tasks
             student.plan = plan
@@ -329,7 +339,7 @@ class Registry:
         join = given is not None and given.join_pool
         return AssessmentPlan(grid, pretrain, join, "" if given is None else given.kind)
 
-    async def _prior_of(self, classroom_id: str, student_id: str) -> dict[str, Any]:
+    async def _prior_of(self, classroom_id: str, student_id: str) -> Prior:
         source = await self.student(classroom_id, student_id)
         async with source.turn:
             try:
@@ -338,7 +348,7 @@ class Registry:
                 raise FailedPreconditionError(
                     f"student {student_id!r} has no prior to give: {error}"
                 ) from None
-        if not prior["gmms"]:
+        if not prior.gmms:
             raise FailedPreconditionError(
                 f"student {student_id!r} has fitted no GMM yet ({source.teacher.episodes} "
                 "episodes); its prior would be empty"
@@ -431,7 +441,7 @@ class Registry:
         async with student.turn:
             return student.view(recent_limit, self.limits.recent_kept)
 
-    async def export_prior(self, classroom_id: str, student_id: str) -> dict[str, Any]:
+    async def export_prior(self, classroom_id: str, student_id: str) -> Prior:
         student = await self.student(classroom_id, student_id)
         async with student.turn:
             try:

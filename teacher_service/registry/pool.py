@@ -11,7 +11,7 @@ A classroom-again student takes the pool as it is when it is added (restricted t
 kinds, and to elders whose pre-test was taken at its own ``pretrain_episodes``), and
 keeps that copy for its life: its teacher's state is tied to its classroom (a
 fingerprint), so a restart must rebuild it with the very same elders. The copy is
-stored as the student's prior (:data:`POOL_FORMAT`).
+stored as the student's prior (a :class:`~teacher_service.teachers.classroom.FrozenPool`).
 
 On the registry's event loop only.
 """
@@ -26,27 +26,21 @@ from typing import TYPE_CHECKING, Any
 from teacher_service.errors import FailedPreconditionError
 from teacher_service.models import FINAL, PRETEST, ClassroomChoice, Neighbour, PoolMember
 from teacher_service.store import Op, Store
-from teacher_service.teachers.classroom import Elder
+from teacher_service.teachers.classroom import Elder, FrozenPool, StoredPrior
 from teacher_service.teachers.classroom_again import ClassroomAGAINTeacher
-from teacher_service.teachers.prior import Prior
 from teacher_service.teachers.task_space import RewardRange
 
 if TYPE_CHECKING:
     from teacher_service.registry.student import Student
 
-__all__ = ["POOL_FORMAT", "Pools", "choice_of", "classroom_of", "elder_of"]
+__all__ = ["Pools", "choice_of", "classroom_of", "elder_of"]
 
 log = logging.getLogger("teacher_service")
 
-POOL_FORMAT = "classroom.pool"
-"""The stored prior of a classroom-again student: the elders it was added with."""
 
-
-def classroom_of(prior: dict[str, Any] | None) -> list[dict[str, Any]] | None:
-    """The elders of a stored classroom-again prior (:data:`POOL_FORMAT`), else None."""
-    if isinstance(prior, dict) and prior.get("format") == POOL_FORMAT:
-        return list(prior["elders"])
-    return None
+def classroom_of(prior: StoredPrior | None) -> list[Elder] | None:
+    """The elders of a stored classroom-again prior (a :class:`FrozenPool`), else None."""
+    return list(prior.elders) if isinstance(prior, FrozenPool) else None
 
 
 def _member(
@@ -134,7 +128,7 @@ class Pools:
 
     def frozen_for(
         self, classroom_id: str, kinds: Sequence[str], pretrain_episodes: int
-    ) -> dict[str, Any]:
+    ) -> FrozenPool:
         """The stored prior of a new classroom-again student: the elders of ``kinds``
         (every kind when empty) whose pre-test was taken at ``pretrain_episodes``."""
         members = self.members(classroom_id)
@@ -159,11 +153,9 @@ class Pools:
                 f"{pretrain_episodes} (this student's pretrain_episodes); theirs were at "
                 f"{episodes}: their profiles would not be comparable"
             )
-        return {
-            "format": POOL_FORMAT,
-            "kinds": sorted(wanted),
-            "elders": [m.elder for m in comparable],
-        }
+        return FrozenPool(
+            tuple(sorted(wanted)), tuple(Elder.from_dict(m.elder) for m in comparable)
+        )
 
 
 def elder_of(student: Student) -> Elder:
@@ -185,14 +177,14 @@ def elder_of(student: Student) -> Elder:
         exported = student.teacher.export_prior()
     except ValueError as error:
         raise FailedPreconditionError(f"student {name!r} cannot join the pool: {error}") from None
-    if not exported["gmms"]:
+    if not exported.gmms:
         raise FailedPreconditionError(
             f"student {name!r} cannot join the pool: its ALP-GMM has fitted no GMM yet "
             f"({student.teacher.episodes} episodes), so it has no curriculum to teach"
         )
     return Elder(
         name=name,
-        prior=Prior.from_dict(exported),
+        prior=exported,
         pretest=student.assessments[PRETEST].returns,
         # The nominal pre-test episode: a new student's profile at its own
         # pretrain_episodes is compared with this one (a late pre-test is still its).

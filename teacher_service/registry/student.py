@@ -37,8 +37,10 @@ from teacher_service.teachers import (
     needs_classroom,
     teacher_hyperparameters,
 )
+from teacher_service.teachers.classroom import StoredPrior
 from teacher_service.teachers.classroom_again import ClassroomAGAINTeacher
 from teacher_service.teachers.gmm_fit import Fitter
+from teacher_service.teachers.prior import Prior
 
 __all__ = ["Student", "new_teacher"]
 
@@ -56,7 +58,7 @@ class Student:
         prior_origin: str,
         teacher: Teacher,
         recent_kept: int,
-        prior: dict[str, Any] | None = None,
+        prior: StoredPrior | None = None,
         max_outstanding: int = Limits.max_outstanding_tasks,
     ) -> None:
         self.key = key
@@ -252,7 +254,7 @@ class Student:
 def new_teacher(
     classroom: ClassroomSpec,
     spec: TeacherSpec,
-    prior: dict[str, Any] | None,
+    prior: StoredPrior | None,
     fitter: Fitter | None = None,
 ) -> Teacher:
     """The teacher ``spec`` describes on ``classroom``'s task space (ValueError if bad)."""
@@ -265,7 +267,7 @@ def new_teacher(
             classroom.high,
             spec.seed,
             classroom.reward_range,
-            prior=None if elders is not None else prior,
+            prior=prior if isinstance(prior, Prior) else None,
             classroom=elders,
             **spec.hyperparameters,
         )

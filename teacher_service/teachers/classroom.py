@@ -50,13 +50,17 @@ from teacher_service.teachers.task_space import RewardRange, TaskSpace
 __all__ = [
     "ELDER_FORMAT",
     "ELDER_VERSION",
+    "POOL_FORMAT",
     "Elder",
+    "FrozenPool",
     "Selection",
+    "StoredPrior",
     "admissible",
     "classroom_fingerprint",
     "parse_classroom",
     "pretest_tasks",
     "select_elder",
+    "stored_prior_from_dict",
 ]
 
 ELDER_FORMAT = "classroom.elder"
@@ -171,6 +175,51 @@ class Elder:
             raise ValueError(f"elder is missing the field {missing}") from None
         except TypeError as error:
             raise ValueError(f"malformed elder: {error}") from None
+
+
+POOL_FORMAT = "classroom.pool"
+"""Format tag of a :class:`FrozenPool`'s JSON form."""
+
+
+@dataclass(frozen=True)
+class FrozenPool:
+    """The prior a classroom-again student is stored with: the elders of its classroom's
+    pool when it was added (of ``kinds``; all kinds when empty), kept for its life, since
+    its teacher's state is tied to that exact classroom (:func:`classroom_fingerprint`)."""
+
+    kinds: tuple[str, ...]
+    elders: tuple[Elder, ...]
+
+    def to_dict(self) -> dict[str, Any]:
+        return {
+            "format": POOL_FORMAT,
+            "kinds": list(self.kinds),
+            "elders": [e.to_dict() for e in self.elders],
+        }
+
+    @classmethod
+    def from_dict(cls, data: object) -> FrozenPool:
+        """Parse the JSON form; every problem is a ``ValueError`` that names it."""
+        if not isinstance(data, dict) or data.get("format") != POOL_FORMAT:
+            raise ValueError(f"not a classroom pool (format {POOL_FORMAT!r})")
+        kinds, elders = data.get("kinds"), data.get("elders")
+        if not isinstance(kinds, list) or not all(isinstance(k, str) for k in kinds):
+            raise ValueError("a classroom pool's kinds must be a list of strings")
+        if not isinstance(elders, list):
+            raise ValueError("a classroom pool's elders must be a list")
+        return cls(tuple(kinds), tuple(Elder.from_dict(e) for e in elders))
+
+
+StoredPrior = Prior | FrozenPool
+"""What a student is stored with as its prior: an ALP-GMM's C_raw/R_raw (IN, AGAIN) or,
+for a classroom-again student, the pool it chooses its elder from."""
+
+
+def stored_prior_from_dict(data: object) -> StoredPrior:
+    """Parse a stored prior's JSON form (:class:`FrozenPool` or :class:`Prior`)."""
+    if isinstance(data, dict) and data.get("format") == POOL_FORMAT:
+        return FrozenPool.from_dict(data)
+    return Prior.from_dict(data)
 
 
 def parse_classroom(

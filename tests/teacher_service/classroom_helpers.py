@@ -12,7 +12,7 @@ import numpy as np
 
 from student_worker.toy import ToyStudent, ToyStudentConfig
 from teacher_service.models import AssessmentPlan
-from teacher_service.teachers import Elder, Prior, make_teacher
+from teacher_service.teachers import Elder, make_teacher
 
 LOW, HIGH, REWARDS = [0.0, 0.0], [1.0, 1.0], (0.0, 1.0)
 CELLS = 4
@@ -85,7 +85,7 @@ def elders_of(client: Any, room: str, names: list[str]) -> list[Elder]:
     return [
         Elder(
             name,
-            Prior.from_dict(client.export_prior(room, name)),
+            client.export_prior(room, name),
             np.array(members[name].elder["pretest"]),
             PRETRAIN,
             np.array(members[name].elder["final"]),
