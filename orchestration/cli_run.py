@@ -1,17 +1,19 @@
 """``classroom run``: run (or resume) an experiment on Ray against a teacher service.
 
-    classroom run EXPERIMENT.toml [--out DIR] [--ray-address auto] [--teacher HOST:PORT]
+    classroom run EXPERIMENT.toml [--out DIR] [--storage URI] [--ray-address auto]
+                  [--teacher HOST:PORT]
     classroom run --preset toy-paper
     classroom run --list-presets
 
 With no ``--ray-address`` it starts a local Ray (``--num-cpus``, default all CPUs) and,
 with no ``--teacher``, an embedded teacher server whose SQLite store lives in the output
 folder; both stop at the end. Run the same command again and it skips finished runs and
-resumes interrupted ones. On a cluster::
+resumes interrupted ones. On a cluster whose nodes share no filesystem, the experiment
+lives in object storage (``--storage``; credentials from the environment)::
 
     ray job submit --address http://HEAD:8265 --working-dir . -- \\
         classroom run --preset paper-default --ray-address auto \\
-        --teacher TEACHER_HOST:50051 --out /shared/results/paper-default
+        --teacher TEACHER_HOST:50051 --storage s3://my-bucket/studies/paper-default
 """
 
 from __future__ import annotations
@@ -66,7 +68,18 @@ def register(subparsers: Any) -> None:
     parser.add_argument("experiment", nargs="?", help="experiment TOML file")
     parser.add_argument("--preset", help="a shipped experiment (see --list-presets)")
     parser.add_argument("--list-presets", action="store_true", help="list presets and exit")
-    parser.add_argument("--out", type=Path, help="results folder (default: results/<name>)")
+    parser.add_argument(
+        "--out",
+        type=Path,
+        help="results folder (default: results/<name>); with --storage, the local copy",
+    )
+    parser.add_argument(
+        "--storage",
+        metavar="URI",
+        help="keep the experiment in this path or URI (s3://bucket/prefix, gs://..., "
+        "anything pyarrow.fs opens), for clusters without a shared filesystem; overrides "
+        "the experiment file's `storage`",
+    )
     parser.add_argument(
         "--ray-address", help="Ray cluster to join ('auto' inside `ray job submit`)"
     )
@@ -136,6 +149,8 @@ def run(args: argparse.Namespace) -> int:
         return 0
 
     from orchestration.experiment import RunOptions, run_experiment
+    from orchestration.layout import ExperimentFolder
+    from student_worker.storage import Storage, check_storage_uri
 
     token = None
     if args.token_file:
@@ -143,6 +158,9 @@ def run(args: argparse.Namespace) -> int:
 
         token = read_token_file(args.token_file)
     out = args.out or Path("results") / spec.name
+    uri = args.storage or spec.storage or None
+    if uri is not None:
+        uri = check_storage_uri(uri)
     stop = _stop_on_first_interrupt()
     try:
         outcome = run_experiment(
@@ -154,17 +172,25 @@ def run(args: argparse.Namespace) -> int:
                 teacher_token=token,
                 num_cpus=args.num_cpus,
                 refit_workers=args.refit_workers,
+                storage=uri,
                 stop=stop,
             ),
         )
     except KeyboardInterrupt:
-        print(f"\ninterrupted: run the same command again to resume from {out}/", file=sys.stderr)
+        print(
+            f"\ninterrupted: run the same command again to resume from {uri or out}/",
+            file=sys.stderr,
+        )
         return 128 + (stop.signum or signal.SIGINT)
     print(outcome.table)
     from orchestration.cli_report import report_after_run
 
-    report_after_run(out)
-    print(f"\nresults in {out}/ (report.md, results.md, results.json, runs/)", file=sys.stderr)
+    folder = ExperimentFolder(out, None if uri is None else Storage(uri))
+    report_after_run(folder)
+    print(
+        f"\nresults in {folder.location}/ (report.md, results.md, results.json, runs/)",
+        file=sys.stderr,
+    )
     if outcome.failed:
         print(f"{len(outcome.failed)} stages failed or were skipped:", file=sys.stderr)
         for key, why in sorted(outcome.failed.items()):

@@ -17,10 +17,18 @@
 
 The slots: ``floor(cluster CPUs / num_cpus per run)`` (and the same for GPUs), read
 from Ray on every round, so nodes that join a cluster are used at once.
+
+With object storage (``storage``, :mod:`student_worker.storage`) the experiment lives at
+the URI and ``OUT`` is the driver's local copy: the spec and ``run.json`` are uploaded as
+they are written, a run's records are copied back when a stage ends (and, for the live
+display, every few seconds), and the results and the report are uploaded at the end. The
+workers keep their run folders on their own nodes' disks and upload them; nothing needs
+a filesystem that every node mounts.
 """
 
 from __future__ import annotations
 
+import dataclasses
 import json
 import math
 import threading
@@ -40,9 +48,13 @@ from orchestration.spec import spec_to_dict as _spec_dict
 from orchestration.table import build_table, format_report_table
 from student_worker.kinds import student_kind
 from student_worker.learners import LearnerSpec
+from student_worker.storage import Storage
 from student_worker.worker import StageResult, StudentWorker, WorkerConfig
 
 __all__ = ["ExperimentOutcome", "RunOptions", "run_experiment"]
+
+PULL_EVERY_S = 5.0
+"""With storage: how often the driver copies the running runs' progress for its display."""
 
 
 @dataclass(frozen=True)
@@ -67,6 +79,9 @@ class RunOptions:
     interfaces (advertised as this node's IP) when joining a cluster."""
     refit_workers: int = 0
     """Embedded teacher server: processes for ALP-GMM refits (0: in the server process)."""
+    storage: str | None = None
+    """The experiment's storage URI (``--storage``); overrides the spec's; ``None``: the
+    spec's, and with none there, ``out`` alone."""
     stop: threading.Event | None = None
     """Set it (from a signal handler, another thread) to stop at the next poll: the
     workers are stopped, every run folder stays resumable, and :func:`run_experiment`
@@ -91,20 +106,33 @@ class ExperimentOutcome:
         return not self.failed
 
 
+def _experiment_folder(spec: ExperimentSpec, options: RunOptions) -> ExperimentFolder:
+    uri = options.storage or spec.storage or None
+    return ExperimentFolder(options.out, None if uri is None else Storage(uri))
+
+
+def _what(spec: ExperimentSpec) -> dict[str, Any]:
+    """The spec without where it is stored (moving an experiment keeps it the same)."""
+    data = _spec_dict(spec)
+    data.pop("storage")
+    return data
+
+
 def _check_out_folder(spec: ExperimentSpec, out: ExperimentFolder) -> None:
     out.path.mkdir(parents=True, exist_ok=True)
     path = out.spec_file
-    if path.exists():
+    if out.download(path):
         import tomllib
 
         existing = spec_from_dict(tomllib.loads(path.read_text()))
-        if _spec_dict(existing) != _spec_dict(spec):
+        if _what(existing) != _what(spec):
             raise ValueError(
-                f"{out.path} holds results of a different experiment (see {path}); "
-                "use another --out or remove it"
+                f"{out.location} holds results of a different experiment (see its "
+                f"{path.name}); use another --out or --storage, or remove it"
             )
     else:
         path.write_text(spec_to_toml(spec))
+        out.upload(path)
 
 
 class _Teacher:
@@ -226,14 +254,20 @@ def _learner_spec(spec: ExperimentSpec, run: Run) -> LearnerSpec:
 
 
 def _worker_config(
-    spec: ExperimentSpec, run: Run, options: RunOptions, address: str
+    spec: ExperimentSpec, run: Run, options: RunOptions, address: str, out: ExperimentFolder
 ) -> WorkerConfig:
-    out = ExperimentFolder(options.out)
     threads = _threads(spec)
     learner = _learner_spec(spec, run)
     milestone = spec.half if run.condition.algorithm == FIRST_RUN else None
+    init_from = str(out.run(run.init_from).half) if run.init_from else None
+    run_dir = str(out.run(run.run_id).path)
+    if out.storage is not None:  # names in storage; each worker keeps a local copy
+        run_dir = out.run_name(run.run_id)
+        init_from = f"{out.run_name(run.init_from)}/half" if run.init_from else None
+        # Uncompressed, a buffer's unchanged blocks are not uploaded again.
+        learner = dataclasses.replace(learner, compress_buffer=False)
     return WorkerConfig(
-        run_dir=str(out.run(run.run_id).path),
+        run_dir=run_dir,
         teacher_address=address,
         classroom_id=_classroom_id(spec),
         student_id=run.run_id,
@@ -241,18 +275,19 @@ def _worker_config(
         budget=run.budget,
         eval_every=spec.eval_every,
         checkpoint_every=spec.checkpoint_every,
-        init_from=str(out.run(run.init_from).half) if run.init_from else None,
+        init_from=init_from,
         milestone_at=milestone,
         num_threads=threads,
         teacher_token=options.teacher_token,
         reconnect_timeout_s=options.reconnect_timeout_s,
         extra={"condition": run.condition.label, "seed_id": run.seed_id},
+        storage=None if out.storage is None else out.storage.uri,
     )
 
 
 def _write_run_json(out: ExperimentFolder, run: Run) -> None:
     path = out.run(run.run_id).run_record
-    if not path.exists():
+    if not out.download(path):
         path.parent.mkdir(parents=True, exist_ok=True)
         path.write_text(
             json.dumps(
@@ -269,6 +304,7 @@ def _write_run_json(out: ExperimentFolder, run: Run) -> None:
                 indent=1,
             )
         )
+        out.upload(path)
 
 
 def _slots(spec: ExperimentSpec, options: RunOptions) -> int:
@@ -290,7 +326,7 @@ def run_experiment(spec: ExperimentSpec, options: RunOptions) -> ExperimentOutco
     from teacher_service.threads import limit_threads
 
     limit_threads(1)
-    _check_out_folder(spec, ExperimentFolder(options.out))
+    _check_out_folder(spec, _experiment_folder(spec, options))
     graph = build_run_graph(spec)
     progress = options.progress or Progress()
 
@@ -320,8 +356,8 @@ def _drive(
 ) -> ExperimentOutcome:
     import ray
 
-    out = ExperimentFolder(options.out)
-    run_dir = {run_id: out.run(run_id) for run_id in graph.runs}
+    out = _experiment_folder(spec, options)
+    run_dir = {run_id: out.pull_run(run_id) for run_id in graph.runs}
     done = [k for k, s in graph.stages.items() if stage_done(run_dir[s.run_id], s)]
     scheduler = Scheduler(graph, done=done)
     if done:
@@ -334,8 +370,14 @@ def _drive(
     scores: dict[str, float] = {}
     start = time.monotonic()
     slots = _slots(spec, options)
+    pulled_at = time.monotonic()
 
     def used_now() -> float:
+        nonlocal pulled_at
+        if out.storage is not None and time.monotonic() - pulled_at >= PULL_EVERY_S:
+            pulled_at = time.monotonic()
+            for run_id in {graph.stages[k].run_id for k in scheduler.running}:
+                out.pull_run(run_id)  # the live display's progress.json
         used = 0.0
         for key, stage in graph.stages.items():
             base = stage.stop_at - stage.cost
@@ -361,7 +403,7 @@ def _drive(
         run = graph.runs[stage.run_id]
         _write_run_json(out, run)
         _ensure_student(teacher, spec, run, out)
-        config = _worker_config(spec, run, options, teacher.address)
+        config = _worker_config(spec, run, options, teacher.address, out)
         if idle:
             actor = idle.pop()
         else:
@@ -394,6 +436,7 @@ def _drive(
                 raise KeyboardInterrupt("the run was asked to stop")
             for ref in ready:
                 key, actor, began = running.pop(ref)
+                out.pull_run(graph.stages[key].run_id)  # its state and prior, for what follows
                 try:
                     result: StageResult = ray.get(ref)
                 except Exception as error:
@@ -426,6 +469,8 @@ def _drive(
     table = format_report_table(build_table([load_folder(out.path)]))  # Table 1, as reported
     out.results_json.write_text(json.dumps(summary, indent=1))
     out.results_md.write_text(f"# {spec.name}\n\n{table}\n")
+    out.upload(out.results_json)
+    out.upload(out.results_md)
     return ExperimentOutcome(
         done=sorted(scheduler.done),
         failed=dict(scheduler.failed),

@@ -27,6 +27,7 @@ import tomli_w
 
 from student_worker.data import DEFAULT_TEST_SET, TEST_SET_NAMES
 from student_worker.kinds import STUDENT_KINDS, student_kind
+from student_worker.storage import check_storage_uri
 from student_worker.toy import ToyStudentConfig
 from teacher_service.teachers import TEACHER_NAMES, needs_classroom, teacher_hyperparameters
 
@@ -160,6 +161,11 @@ class ExperimentSpec:
     """Overrides of :class:`student_worker.sac.config.SACConfig` (walker students)."""
     max_restarts: int = 3
     """How often Ray restarts a dead worker before the run counts as failed."""
+    storage: str = ""
+    """Where the experiment lives when its nodes share no filesystem: a path or a URI that
+    ``pyarrow.fs.FileSystem.from_uri`` opens (``s3://bucket/prefix``, ``gs://...``); see
+    :mod:`student_worker.storage`. Empty: the local ``--out`` folder. Never credentials:
+    they come from the environment."""
     pretrained: str = ""
     """Walker: start every run's SAC networks from this pretrained walker instead of a
     random initialisation: a shipped name (``"walker-default-flat"``, see
@@ -210,6 +216,8 @@ class ExperimentSpec:
                     check_backend(overrides["gmm_backend"])
                 except ValueError as error:
                     raise ValueError(f"[teacher_hyperparameters.{name}]: {error}") from None
+        if self.storage:
+            check_storage_uri(self.storage)  # a ValueError naming the problem
         if self.pretrained and not kind.has_networks:
             raise ValueError(
                 f"pretrained is for walker students; the {self.student} has no networks"
@@ -252,9 +260,29 @@ def _dataclass_from(cls: type, data: dict[str, Any], where: str) -> Any:
     return cls(**data)
 
 
+_CREDENTIAL_KEYS = re.compile(
+    r"(access[_-]?key|secret|session[_-]?token|password|credentials?)", re.IGNORECASE
+)
+
+
+def _refuse_credentials(data: dict[str, Any], where: str = "") -> None:
+    """An experiment file is copied next to the results: credentials never belong in it."""
+    for key, value in data.items():
+        if _CREDENTIAL_KEYS.search(str(key)):
+            raise ValueError(
+                f"{where}{key!r} looks like a credential: an experiment file never holds "
+                "credentials (it is copied next to the results); set them in the "
+                "environment (AWS_ACCESS_KEY_ID, AWS_SECRET_ACCESS_KEY, ...) or the "
+                "provider's config file"
+            )
+        if isinstance(value, dict):
+            _refuse_credentials(value, f"{where}[{key}] ")
+
+
 def spec_from_dict(data: dict[str, Any]) -> ExperimentSpec:
     """Validate plain TOML data into a spec; every error names the offending key."""
     data = dict(data)
+    _refuse_credentials(data)
     known = {f.name for f in fields(ExperimentSpec)} | {"seed"}
     unknown = sorted(set(data) - known)
     if unknown:
@@ -304,6 +332,7 @@ def spec_from_dict(data: dict[str, Any]) -> ExperimentSpec:
         sac=sac,
         max_restarts=int(data.get("max_restarts", default["max_restarts"])),
         pretrained=str(data.get("pretrained", default["pretrained"])),
+        storage=str(data.get("storage", default["storage"])),
     )
 
 
@@ -339,6 +368,7 @@ def spec_to_dict(spec: ExperimentSpec) -> dict[str, Any]:
         "first_run_rho": spec.first_run_rho,
         "max_restarts": spec.max_restarts,
         "pretrained": spec.pretrained,
+        "storage": spec.storage,
         "resources": asdict(spec.resources),
         "teacher_hyperparameters": spec.teacher_hyperparameters,
         "toy": asdict(spec.toy),

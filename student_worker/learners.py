@@ -57,6 +57,9 @@ class LearnerSpec:
     pretrained: str = ""
     """Walker: a pretrained walker (shipped name or checkpoint folder) the networks start
     from instead of a random initialisation (see :mod:`student_worker.pretrain`)."""
+    compress_buffer: bool = True
+    """Walker: save the replay buffer compressed. Off when checkpoints go to object
+    storage, which uploads only the blocks that changed (:mod:`student_worker.storage`)."""
 
 
 class Learner(Protocol):
@@ -224,7 +227,7 @@ class WalkerLearner:
     def save(self, path: Path) -> None:
         from student_worker.sac.checkpoint import save_agent
 
-        save_agent(self.agent, path / "sac")
+        save_agent(self.agent, path / "sac", compress=self.spec.compress_buffer)
         (path / "learner.npz").write_bytes(encode_state({"episodes": self.episodes}))
 
     def save_initial(self, path: Path) -> None:

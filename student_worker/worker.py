@@ -34,6 +34,11 @@ equal, and the toy study gives the same final numbers as an uninterrupted one.
 The one gap: a crash between the very first task's issue and the first checkpoint leaves
 that task outstanding in the teacher (the restarted worker asks for a new first task).
 The worker checkpoints right after receiving the first task to keep the window small.
+
+With object storage (``WorkerConfig.storage``) the run folder is a local copy in this
+node's scratch folder: before it resumes the worker makes it what storage holds, each
+journal row reaches storage before its report, and each checkpoint is uploaded after it
+is written (:mod:`student_worker.storage`), so the run resumes on any node.
 """
 
 from __future__ import annotations
@@ -56,6 +61,7 @@ from student_worker.kinds import make_learner
 from student_worker.learners import Learner, LearnerSpec, commit_dir, fresh_dir, readable_dir
 from student_worker.run_folder import RunFolder, write_json
 from student_worker.run_state import PendingTask, RunState
+from student_worker.storage import RunStore, Storage
 from teacher_service.teachers.prior import Prior
 from teacher_service.threads import limit_threads
 
@@ -91,6 +97,10 @@ class WorkerConfig:
     """Also write the evaluation scalars as TensorBoard event files under ``tb/``."""
     extra: dict[str, Any] = field(default_factory=dict)
     """Free-form labels copied into ``worker.json`` (condition, seed id)."""
+    storage: str | None = None
+    """The experiment's storage URI (:mod:`student_worker.storage`). Then ``run_dir`` and
+    ``init_from`` are names inside it (``runs/<id>``, ``runs/<id>/half``) and the run
+    folder is a local copy in this node's scratch folder."""
 
 
 @dataclass(frozen=True)
@@ -135,6 +145,9 @@ class StudentWorker:
             retain_freed_heap()  # SAC's large temporaries stay mapped (see heap.py)
         self.config: WorkerConfig | None = None
         self.folder = RunFolder(".")
+        self.store: RunStore | None = None
+        """The run in object storage, when the experiment has one."""
+        self.init_from: Path | None = None
 
     def _record_start(self) -> int:
         path = self.folder.worker_record
@@ -166,8 +179,7 @@ class StudentWorker:
 
         started = time.perf_counter()
         self.config = cfg = config
-        self.folder = RunFolder(config.run_dir)
-        self.folder.path.mkdir(parents=True, exist_ok=True)
+        self._open_folder(cfg)
         attempt = self._record_start()
         stop_at = min(stop_at, cfg.budget)
         learner, state = self._restore()
@@ -191,6 +203,23 @@ class StudentWorker:
             replayed,
         )
 
+    def _open_folder(self, cfg: WorkerConfig) -> None:
+        """The run folder (and a fine-tune's start), local or copied from storage."""
+        self.init_from = None if cfg.init_from is None else Path(cfg.init_from)
+        if cfg.storage is None:
+            self.store = None
+            self.folder = RunFolder(cfg.run_dir)
+            self.folder.path.mkdir(parents=True, exist_ok=True)
+            return
+        storage = Storage(cfg.storage)
+        scratch = storage.scratch(_ray_node_id())
+        self.folder = RunFolder(scratch / cfg.run_dir)
+        self.store = RunStore(storage, self.folder.path.name)
+        self.store.pull(self.folder)
+        if cfg.init_from is not None:  # runs/<first run>/half
+            first = Path(cfg.init_from).parent
+            self.init_from = RunStore(storage, first.name).pull_half(scratch / first)
+
     def _restore(self) -> tuple[Learner, RunState]:
         cfg = self.config
         assert cfg is not None
@@ -209,10 +238,10 @@ class StudentWorker:
                 tmp.write_text(text)
                 os.replace(tmp, folder.metrics)
             return learner, state
-        if cfg.init_from is not None:
-            source = readable_dir(Path(cfg.init_from))
+        if self.init_from is not None:
+            source = readable_dir(self.init_from)
             if source is None:
-                raise FileNotFoundError(f"fine-tune checkpoint {cfg.init_from} is missing")
+                raise FileNotFoundError(f"fine-tune checkpoint {self.init_from} is missing")
             learner.load_initial(source)
         for path in (folder.journal, folder.metrics):
             path.unlink(missing_ok=True)
@@ -229,6 +258,8 @@ class StudentWorker:
         learner.save(tmp)
         (tmp / RunFolder.STATE).write_text(state.to_json())
         commit_dir(tmp, path)
+        if self.store is not None:
+            self.store.push(self.folder, state.to_dict())
 
 
 class _Loop:
@@ -316,6 +347,8 @@ class _Loop:
             # The row is with the OS before its report goes out (the protocol above).
             line = _journal_line(state.episodes, pending.task_id, pending.task, reward, steps)
             self.journal.append(line)
+            if self.worker.store is not None:
+                self.worker.store.push_row(state.episodes, line)
             self._report(pending.task_id, reward, pending.task)
             self._after_episode()
         self._finish(stop_at)
@@ -325,10 +358,11 @@ class _Loop:
         now = time.monotonic()
         if now - self._progress_at >= PROGRESS_EVERY_S:
             self._progress_at = now
-            write_json(
-                self.worker.folder.progress,
-                {"episodes": state.episodes, "used": state.used, "score": state.score},
-            )
+            folder = self.worker.folder
+            progress = {"episodes": state.episodes, "used": state.used, "score": state.score}
+            write_json(folder.progress, progress)
+            if self.worker.store is not None:
+                self.worker.store.put_file(folder.progress, "progress.json")
         at_milestone = not state.milestone_done and state.used >= (cfg.milestone_at or 0)
         if state.used >= state.next_eval or at_milestone:
             self._evaluate()
