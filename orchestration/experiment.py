@@ -307,6 +307,15 @@ def _write_run_json(out: ExperimentFolder, run: Run) -> None:
         out.upload(path)
 
 
+def _lost_worker(error: BaseException) -> bool:
+    """The stage failed because its actor's process or node went away (not its code)."""
+    import ray
+
+    return isinstance(error, ray.exceptions.RayActorError) and not isinstance(
+        error, ray.exceptions.RayTaskError
+    )
+
+
 def _slots(spec: ExperimentSpec, options: RunOptions) -> int:
     import ray
 
@@ -377,7 +386,10 @@ def _drive(
         if out.storage is not None and time.monotonic() - pulled_at >= PULL_EVERY_S:
             pulled_at = time.monotonic()
             for run_id in {graph.stages[k].run_id for k in scheduler.running}:
-                out.pull_run(run_id)  # the live display's progress.json
+                try:
+                    out.pull_run(run_id)  # the live display's progress.json
+                except OSError as error:  # for the display only: try again next time
+                    progress.event(f"could not read {run_id} from storage: {error}")
         used = 0.0
         for key, stage in graph.stages.items():
             base = stage.stop_at - stage.cost
@@ -399,12 +411,14 @@ def _drive(
             scores=dict(scores),
         )
 
-    def launch(stage: Stage) -> None:
+    relaunched: dict[str, int] = {}  # stage key -> fresh actors after a lost one
+
+    def launch(stage: Stage, fresh: bool = False) -> None:
         run = graph.runs[stage.run_id]
         _write_run_json(out, run)
         _ensure_student(teacher, spec, run, out)
         config = _worker_config(spec, run, options, teacher.address, out)
-        if idle:
+        if idle and not fresh:
             actor = idle.pop()
         else:
             actor = remote_worker.options(
@@ -443,6 +457,14 @@ def _drive(
                     # The call raised, or the actor died more than max_restarts times;
                     # either way this actor is not reused.
                     ray.kill(actor, no_restart=True)
+                    if _lost_worker(error) and relaunched.get(key, 0) < spec.max_restarts:
+                        # Its node went away: Ray spends the call's retries before it
+                        # declares the node dead. A fresh actor lands on a live node and
+                        # resumes from the run folder (from storage, on another node).
+                        relaunched[key] = relaunched.get(key, 0) + 1
+                        progress.event(f"lost the worker of {key}; restarting it: {error}")
+                        launch(graph.stages[key], fresh=True)
+                        continue
                     skipped = scheduler.fail(key, f"{type(error).__name__}: {error}")
                     progress.event(f"FAILED {key}: {str(error).splitlines()[0][:300]}")
                     for k in skipped:

@@ -50,6 +50,7 @@ import json
 import os
 import shutil
 import tempfile
+import time
 from collections.abc import Iterator
 from dataclasses import dataclass
 from pathlib import Path
@@ -64,6 +65,7 @@ __all__ = [
     "PushStats",
     "RunStore",
     "Storage",
+    "StorageChanged",
     "check_storage_uri",
     "is_uri",
 ]
@@ -210,6 +212,12 @@ class Storage:
         that nodes sharing a machine still keep separate local copies)."""
         tag = _hash(self.uri.encode())[:12]
         return Path(tempfile.gettempdir()) / "classroom-scratch" / tag / (node or "local")[:16]
+
+
+class StorageChanged(FileNotFoundError):
+    """A block or journal row the manifest (or the listing) named is gone: for a reader,
+    the worker moved on to a newer snapshot mid-read (read again); for the worker that
+    owns the run, damaged storage."""
 
 
 @dataclass
@@ -385,7 +393,7 @@ class RunStore:
         if not rows:
             return
         if rows != list(range(base + 1, base + 1 + len(rows))):
-            raise RuntimeError(
+            raise StorageChanged(
                 f"{self.storage.uri}/{self.prefix}/journal: rows {rows[0]}..{rows[-1]} after "
                 f"snapshot row {base} have gaps; the stored journal is damaged"
             )
@@ -393,7 +401,7 @@ class RunStore:
             for n in rows:
                 data = self.storage.read(self._name(names[n]))
                 if data is None:
-                    raise RuntimeError(f"journal row {n} of {self.prefix} vanished")
+                    raise StorageChanged(f"journal row {n} of {self.prefix} vanished")
                 f.write(data)
 
     def _fetch(self, root: Path, files: dict[str, Any], only: str = "") -> None:
@@ -414,7 +422,7 @@ class RunStore:
                 for digest in entry["blocks"]:
                     packed = self.storage.read(self._name(f"blobs/{digest}.zst"))
                     if packed is None:
-                        raise FileNotFoundError(f"{self.prefix}: block {digest} of {rel}")
+                        raise StorageChanged(f"{self.prefix}: block {digest} of {rel} vanished")
                     size = min(left, BLOCK_SIZE)  # every block is full but the last
                     f.write(pa.decompress(packed, size, codec=_CODEC, asbytes=True))
                     left -= size
@@ -430,7 +438,7 @@ class RunStore:
         self._fetch(root, manifest["files"], only="half/")
         return root / "half"
 
-    def pull_light(self, folder: RunFolder, attempts: int = 3) -> None:
+    def pull_light(self, folder: RunFolder, attempts: int = 5) -> None:
         """What a reader needs of the run (records, journal, metrics, prior, the state),
         never the learners; safe while the worker uploads (a block deleted under us by a
         newer snapshot: read the newer manifest and try again)."""
@@ -438,9 +446,10 @@ class RunStore:
             try:
                 self._pull_light_once(folder)
                 return
-            except FileNotFoundError:
+            except StorageChanged:
                 if attempt + 1 == attempts:
                     raise
+                time.sleep(0.1 * (attempt + 1))
 
     def _pull_light_once(self, folder: RunFolder) -> None:
         folder.path.mkdir(parents=True, exist_ok=True)
