@@ -155,10 +155,13 @@ class Storage:
     def _key(self, name: str) -> str:
         return f"{self.root}/{name}" if name else self.root
 
+    # compression=None everywhere: by default pyarrow (de)compresses a stream by its
+    # name's extension, and the blocks are ``.zst`` already compressed here.
+
     def read(self, name: str) -> bytes | None:
         """The object's bytes; None when there is none."""
         try:
-            with self.fs.open_input_stream(self._key(name)) as f:
+            with self.fs.open_input_stream(self._key(name), compression=None) as f:
                 return bytes(f.read())
         except FileNotFoundError:
             return None
@@ -172,11 +175,11 @@ class Storage:
         if self.local:
             self.fs.create_dir(key.rsplit("/", 1)[0], recursive=True)
             tmp = f"{key}.tmp"
-            with self.fs.open_output_stream(tmp) as f:
+            with self.fs.open_output_stream(tmp, compression=None) as f:
                 f.write(data)
             self.fs.move(tmp, key)
         else:
-            with self.fs.open_output_stream(key) as f:
+            with self.fs.open_output_stream(key, compression=None) as f:
                 f.write(data)
 
     def delete(self, name: str) -> None:

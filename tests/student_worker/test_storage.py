@@ -159,8 +159,9 @@ def test_a_crash_mid_upload_leaves_the_previous_snapshot_and_the_run_still_ends_
     assert stored == referenced  # the dead upload's orphans were collected
 
 
-def test_a_snapshot_uploads_only_the_blocks_that_changed(s3, tmp_path):
-    storage = Storage(s3)
+@pytest.mark.parametrize("where", ["s3", "local path"])
+def test_a_snapshot_uploads_only_the_blocks_that_changed(s3, tmp_path, where):
+    storage = Storage(s3 if where == "s3" else str(tmp_path / "storage"))
     store = RunStore(storage, "r")
     folder = RunFolder(tmp_path / "r")
     (folder.checkpoint / "sac").mkdir(parents=True)
@@ -181,6 +182,16 @@ def test_a_snapshot_uploads_only_the_blocks_that_changed(s3, tmp_path):
     copy = RunFolder(tmp_path / "copy")
     assert RunStore(storage, "r").pull(copy)
     assert (copy.checkpoint / "sac" / "buffer.npz").read_bytes() == big.read_bytes()
+    # A stored block is its bytes compressed once with zstd, named by their hash.
+    import pyarrow as pa
+
+    manifest = storage.read_json(f"runs/r/{MANIFEST}")
+    first = manifest["files"]["checkpoint/sac/buffer.npz"]["blocks"][0]
+    packed = storage.read(f"runs/r/blobs/{first}.zst")
+    assert (
+        pa.decompress(packed, BLOCK_SIZE, codec="zstd", asbytes=True)
+        == big.read_bytes()[:BLOCK_SIZE]
+    )
 
 
 def test_a_reader_copy_has_the_records_and_no_learners(s3, tmp_path):
