@@ -106,3 +106,43 @@ def test_a_broken_file_is_reported_with_its_path(tmp_path):
     path.write_text("name = [")
     with pytest.raises(ValueError, match=r"bad\.toml"):
         load_experiment(path)
+
+
+@pytest.mark.parametrize(
+    "change",
+    [
+        {"aws_secret_access_key": "shh"},
+        {"storage_credentials": {"key": "shh"}},
+        {"sac": {"access_key": "shh"}},
+        {"storage": "s3://bucket/study?access_key=AKIA&secret_key=shh"},
+        {"storage": "s3://AKIA:shh@bucket/study"},
+    ],
+)
+def test_an_experiment_file_carrying_credentials_is_refused(tmp_path, change):
+    import tomli_w
+
+    path = tmp_path / "e.toml"
+    path.write_text(tomli_w.dumps({**MINIMAL, **change}))
+    with pytest.raises(ValueError, match="credential") as error:
+        load_experiment(path)
+    assert "shh" not in str(error.value)  # the secret is not echoed
+    assert "AWS_ACCESS_KEY_ID" in str(error.value)  # where credentials go instead
+
+
+def test_storage_is_a_path_or_a_uri_and_round_trips(tmp_path):
+    uri = "s3://bucket/studies/x?endpoint_override=127.0.0.1:9000&scheme=http"
+    spec = spec_from_dict({**MINIMAL, "storage": uri})
+    assert spec.storage == uri
+    assert spec_from_dict(tomllib.loads(spec_to_toml(spec))) == spec
+    assert spec_from_dict(MINIMAL).storage == ""  # default: the local --out folder
+
+
+def test_classroom_run_refuses_a_storage_uri_with_credentials_before_starting(capsys):
+    from orchestration.cli import main
+
+    code = main(
+        ["run", "--preset", "quickstart", "--storage", "s3://b/p?secret_key=shh", "--seeds", "1"]
+    )
+    assert code == 2
+    err = capsys.readouterr().err
+    assert "credentials never go into a URI" in err and "shh" not in err
