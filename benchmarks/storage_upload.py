@@ -249,7 +249,7 @@ def main(argv: list[str] | None = None) -> int:
         r["overhead"] = ratio
         print(
             f"  {target:5s} upload {push_s:.1f} s + {episodes:.0f} journal rows x "
-            f"{r['row_put_s'] * 1e3:.1f} ms = {100 * ratio:.2f}% of the compute "
+            f"{r['row_put_s'] * 1e3:.2f} ms = {100 * ratio:.2f}% of the compute "
             f"({'within' if ratio < 0.05 else 'OVER'} the 5% target)"
         )
     if args.json:

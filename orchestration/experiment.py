@@ -387,7 +387,7 @@ def _drive(
             pulled_at = time.monotonic()
             for run_id in {graph.stages[k].run_id for k in scheduler.running}:
                 try:
-                    out.pull_run(run_id)  # the live display's progress.json
+                    out.pull_run(run_id, status_only=True)  # for the live display
                 except OSError as error:  # for the display only: try again next time
                     progress.event(f"could not read {run_id} from storage: {error}")
         used = 0.0

@@ -65,16 +65,17 @@ class ExperimentFolder:
         path.write_bytes(data)
         return True
 
-    def pull_run(self, run_id: str) -> RunFolder:
-        """The run's folder, refreshed from storage with what readers need (not the
-        learners)."""
+    def pull_run(self, run_id: str, status_only: bool = False) -> RunFolder:
+        """The run's folder, refreshed from storage with what readers need (never the
+        learners); ``status_only``: just its progress and checkpoint state."""
         folder = self.run(run_id)
         if self.storage is not None:
-            RunStore(self.storage, run_id).pull_light(folder)
+            store = RunStore(self.storage, run_id)
+            if status_only:
+                store.pull_status(folder)
+            else:
+                store.pull_light(folder)
         return folder
-
-    def store(self, run_id: str) -> RunStore | None:
-        return None if self.storage is None else RunStore(self.storage, run_id)
 
     @property
     def spec_file(self) -> Path:

@@ -454,6 +454,19 @@ class RunStore:
                     raise
                 time.sleep(0.1 * (attempt + 1))
 
+    def pull_status(self, folder: RunFolder) -> None:
+        """Only how far the run got (``progress.json`` and the snapshot's state): what a
+        live display needs, two small reads."""
+        folder.path.mkdir(parents=True, exist_ok=True)
+        self.get_file("progress.json", folder.progress)
+        manifest = self.manifest()
+        if manifest is not None:
+            self._write_state(folder, manifest)
+
+    def _write_state(self, folder: RunFolder, manifest: dict[str, Any]) -> None:
+        folder.checkpoint.mkdir(parents=True, exist_ok=True)
+        _write_atomic(folder.checkpoint / RunFolder.STATE, json.dumps(manifest["state"]).encode())
+
     def _pull_light_once(self, folder: RunFolder) -> None:
         folder.path.mkdir(parents=True, exist_ok=True)
         for rel in _NOT_SNAPSHOTTED:
@@ -468,8 +481,7 @@ class RunStore:
         }
         self._fetch(folder.path, light)
         self._append_rows(folder, manifest["journal_rows"])
-        folder.checkpoint.mkdir(exist_ok=True)
-        _write_atomic(folder.checkpoint / RunFolder.STATE, json.dumps(manifest["state"]).encode())
+        self._write_state(folder, manifest)
         if any(r.startswith("half/") for r in manifest["files"]):
             folder.half.mkdir(exist_ok=True)  # present, as in the worker's folder
 

@@ -227,6 +227,13 @@ def test_a_reader_copy_has_the_records_and_no_learners(s3, tmp_path):
     assert copy.read_state().milestone_done and copy.half.is_dir()
     assert json.loads(copy.run_record.read_text()) == {"run_id": "r"}
     assert not (copy.checkpoint / "toy.npz").exists()
+    # The live display's read: progress and state only.
+    (tmp_path / "progress.json").write_text('{"episodes": 2, "used": 2, "score": null}')
+    store.put_file(tmp_path / "progress.json", "progress.json")
+    status = RunFolder(tmp_path / "status")
+    store.pull_status(status)
+    assert status.used() == 2 and status.read_state().used == 1
+    assert not status.journal.exists() and not status.metrics.exists()
     half = store.pull_half(tmp_path / "second")
     assert (half / "toy.npz").read_bytes() == b"half learner"
 
