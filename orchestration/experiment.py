@@ -450,9 +450,9 @@ def _drive(
                 raise KeyboardInterrupt("the run was asked to stop")
             for ref in ready:
                 key, actor, began = running.pop(ref)
-                out.pull_run(graph.stages[key].run_id)  # its state and prior, for what follows
                 try:
                     result: StageResult = ray.get(ref)
+                    out.pull_run(graph.stages[key].run_id)  # its state and prior, for next
                 except Exception as error:
                     # The call raised, or the actor died more than max_restarts times;
                     # either way this actor is not reused.
@@ -462,9 +462,13 @@ def _drive(
                         # declares the node dead. A fresh actor lands on a live node and
                         # resumes from the run folder (from storage, on another node).
                         relaunched[key] = relaunched.get(key, 0) + 1
-                        progress.event(f"lost the worker of {key}; restarting it: {error}")
-                        launch(graph.stages[key], fresh=True)
-                        continue
+                        first_line = str(error).splitlines()[0][:300]
+                        progress.event(f"lost the worker of {key}, restarting it: {first_line}")
+                        try:
+                            launch(graph.stages[key], fresh=True)
+                            continue
+                        except Exception as again:  # e.g. the teacher refused the student
+                            error = again
                     skipped = scheduler.fail(key, f"{type(error).__name__}: {error}")
                     progress.event(f"FAILED {key}: {str(error).splitlines()[0][:300]}")
                     for k in skipped:

@@ -19,9 +19,9 @@ Layout of one run under ``URI/runs/<run id>/``::
 Why blocks named by content: a checkpoint rewrites ``buffer.npz`` (the replay buffer,
 432 MB at the paper's 2M transitions) but changes only the rows added since the last
 one; the unchanged 8 MiB blocks hash the same and are not uploaded again, so a
-checkpoint costs about what changed. The worker saves the buffer uncompressed when it has
-storage (:data:`UNCOMPRESSED`): compression inside the file would change every byte
-after the first new row.
+checkpoint costs about what changed. With storage the orchestrator has the buffer saved
+uncompressed (``LearnerSpec.compress_buffer``): compression inside the file would change
+every byte after the first new row; each block is compressed on its own instead.
 
 The write-ahead guarantee across the upload (see :mod:`student_worker.worker`):
 
@@ -61,7 +61,6 @@ from student_worker.run_folder import RunFolder
 
 __all__ = [
     "BLOCK_SIZE",
-    "UNCOMPRESSED",
     "PushStats",
     "RunStore",
     "Storage",
@@ -73,9 +72,6 @@ __all__ = [
 BLOCK_SIZE = 8 * 1024 * 1024
 """Bytes per block: small enough that a checkpoint re-sends little beyond what changed,
 large enough that a 432 MB buffer is only 54 objects."""
-
-UNCOMPRESSED = True
-"""Replay buffers are saved uncompressed when they go to storage (see the module doc)."""
 
 MANIFEST = "manifest.json"
 _FORMAT = 1
