@@ -38,7 +38,9 @@ The worker checkpoints right after receiving the first task to keep the window s
 With object storage (``WorkerConfig.storage``) the run folder is a local copy in this
 node's scratch folder: before it resumes the worker makes it what storage holds, each
 journal row reaches storage before its report, and each checkpoint is uploaded after it
-is written (:mod:`student_worker.storage`), so the run resumes on any node.
+is written (:mod:`student_worker.storage`), so the run resumes on any node. A stage that
+ends deletes its local copy (storage holds it all; a walker's is about 0.5 GB), so a
+node's disk holds only the runs it is training.
 """
 
 from __future__ import annotations
@@ -194,6 +196,10 @@ class StudentWorker:
             stream.close()
         finally:
             client.close()
+        if self.store is not None:  # uploaded at the stage's last checkpoint
+            shutil.rmtree(self.folder.path)
+            if self.init_from is not None:
+                shutil.rmtree(self.init_from.parent)
         return StageResult(
             cfg.student_id,
             state.episodes,
@@ -216,9 +222,9 @@ class StudentWorker:
         self.folder = RunFolder(scratch / cfg.run_dir)
         self.store = RunStore(storage, self.folder.path.name)
         self.store.pull(self.folder)
-        if cfg.init_from is not None:  # runs/<first run>/half
-            first = Path(cfg.init_from).parent
-            self.init_from = RunStore(storage, first.name).pull_half(scratch / first)
+        if cfg.init_from is not None:  # runs/<first run>/half, copied for this run alone
+            first = RunStore(storage, Path(cfg.init_from).parent.name)
+            self.init_from = first.pull_half(scratch / "init" / self.folder.path.name)
 
     def _restore(self) -> tuple[Learner, RunState]:
         cfg = self.config

@@ -90,8 +90,8 @@ def _scratch_nodes(storage: Storage) -> dict[str, set[str]]:
     run's node also holds the first run's downloaded ``half/``, nothing else of it)."""
     root = storage.scratch(None).parent
     return {
-        node.name: {p.name for p in (node / "runs").iterdir() if (p / "checkpoint").is_dir()}
-        for node in root.iterdir()
+        node.name: {p.name for p in (node / "runs").glob("*") if (p / "checkpoint").is_dir()}
+        for node in (root.iterdir() if root.is_dir() else [])
     }
 
 
@@ -106,13 +106,14 @@ def test_a_toy_experiment_on_s3_completes_and_its_report_reads_from_s3(
         assert outcome.summary == uninterrupted[1].summary  # the toy is deterministic
         for name in ("experiment.toml", "results.json", "results.md"):
             assert storage.read(name) is not None
-        # The nodes kept separate local folders and both took stages (a stage may run
-        # on another node than the run's previous one: it starts from S3 there).
-        where = _scratch_nodes(storage)
-        assert set().union(*where.values()) == {
-            p.name for p in (uninterrupted[0] / "runs").iterdir()
+        # Both nodes trained (the last stages ran side by side, one CPU each), and a
+        # stage that ended left nothing on its node's disk: S3 holds it all.
+        nodes = {
+            json.loads(p.read_text())["node_id"]
+            for p in (tmp_path / "copy" / "runs").glob("*/worker.json")
         }
-        assert len(where) == 2
+        assert len(nodes) == 2
+        assert all(not runs for runs in _scratch_nodes(storage).values())
 
         capsys.readouterr()
         storage.delete("report.md")

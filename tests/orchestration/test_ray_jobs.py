@@ -1,9 +1,11 @@
 """The README's Ray Jobs flow, as a user runs it from a fresh install, on loopback.
 
 ``ray start --head`` (Ray's dashboard, from the ``cluster`` extra), with Ray 2.60's token
-authentication; ``classroom serve``; ``ray job submit`` of a toy experiment; the report.
-Everything runs on free loopback ports with its own temp folder and its own token file
-(``RAY_AUTH_TOKEN_PATH``: the user's ``~/.ray/auth_token`` is never touched).
+authentication; ``classroom serve``; ``ray job submit`` of a toy experiment kept in S3
+(moto on loopback, credentials in the environment of ``ray start``, as the README says);
+``classroom report`` of the URI. Everything runs on free loopback ports with its own temp
+folder and its own token file (``RAY_AUTH_TOKEN_PATH``: the user's ``~/.ray/auth_token``
+is never touched).
 
 The head is stopped by ending the ``ray start --head --block`` process this test started
 (which stops the processes it started), not by ``ray stop``: ``ray stop`` takes no
@@ -28,7 +30,9 @@ import pytest
 
 pytest.importorskip("ray.dashboard")
 
+from student_worker.storage import Storage
 from teacher_service.client import TeacherClient
+from tests.s3_server import BUCKET, s3_server
 
 pytestmark = pytest.mark.slow
 
@@ -88,13 +92,22 @@ def _wait_for_dashboard(url: str, env: dict[str, str], head: subprocess.Popen[by
     raise TimeoutError(f"the Ray dashboard at {url} did not answer")
 
 
-def test_ray_jobs_flow_from_the_readme(tmp_path):
+@pytest.fixture()
+def s3_env(monkeypatch):
+    with s3_server() as env:
+        for key, value in env.items():
+            monkeypatch.setenv(key, value)
+        yield env
+
+
+def test_ray_jobs_flow_from_the_readme(tmp_path, s3_env):
     # A short temp folder: Ray's Unix sockets live under it (108-character limit).
     ray_tmp = Path(tempfile.mkdtemp(prefix="rj-", dir="/tmp"))
     token_file = tmp_path / "auth_token"
     token_file.write_text(secrets.token_hex(32))
+    uri = f"s3://{BUCKET}/studies/toy-jobs"
     env = {
-        **os.environ,
+        **os.environ,  # the S3 credentials and endpoint among them
         "PATH": f"{BIN}{os.pathsep}{os.environ.get('PATH', '')}",
         "RAY_AUTH_MODE": "token",  # on every node and where jobs are submitted
         "RAY_AUTH_TOKEN_PATH": str(token_file),
@@ -104,7 +117,6 @@ def test_ray_jobs_flow_from_the_readme(tmp_path):
     work = tmp_path / "job"
     work.mkdir()
     (work / "toy-jobs.toml").write_text(EXPERIMENT)
-    out = tmp_path / "results"
 
     head = subprocess.Popen(
         [
@@ -153,7 +165,8 @@ def test_ray_jobs_flow_from_the_readme(tmp_path):
             [
                 str(BIN / "ray"), "job", "submit", "--address", url, "--working-dir", str(work),
                 "--", "classroom", "run", "toy-jobs.toml", "--ray-address", "auto",
-                "--teacher", f"127.0.0.1:{teacher}", "--out", str(out),
+                "--teacher", f"127.0.0.1:{teacher}", "--storage", uri,
+                "--out", str(tmp_path / "driver-copy"),
             ],
             env=env,
             capture_output=True,
@@ -162,18 +175,20 @@ def test_ray_jobs_flow_from_the_readme(tmp_path):
         )  # fmt: skip
         assert submitted.returncode == 0, submitted.stdout[-3000:] + submitted.stderr[-3000:]
         assert "succeeded" in submitted.stdout.lower()
-        results = json.loads((out / "results.json").read_text())
+        storage = Storage(uri)
+        results = json.loads(storage.read("results.json") or b"{}")
         assert set(results) == {"alp-gmm", "random"}
 
+        storage.delete("report.md")
         report = subprocess.run(
-            [str(BIN / "classroom"), "report", str(out)],
+            [str(BIN / "classroom"), "report", uri],
             env=env,
             capture_output=True,
             text=True,
             timeout=120,
         )
         assert report.returncode == 0, report.stderr
-        assert "all 2 runs finished" in (out / "report.md").read_text()
+        assert b"all 2 runs finished" in (storage.read("report.md") or b"")
     finally:
         if serve is not None:
             _stop(serve)

@@ -73,7 +73,14 @@ def _competence(checkpoint: Path) -> np.ndarray:
 
 def _lose_the_node(storage: Storage) -> None:
     """What another node sees: none of this node's local files."""
-    shutil.rmtree(storage.scratch(None))
+    shutil.rmtree(storage.scratch(None), ignore_errors=True)
+
+
+def _stored(storage: Storage, run: str, tmp: Path) -> RunFolder:
+    """The run as storage holds it, copied into a fresh folder."""
+    folder = RunFolder(tmp / "stored" / run)
+    assert RunStore(storage, run).pull(folder)
+    return folder
 
 
 def test_a_run_resumed_from_s3_on_a_bare_node_matches_an_uninterrupted_run(s3, service, tmp_path):
@@ -85,17 +92,18 @@ def test_a_run_resumed_from_s3_on_a_bare_node_matches_an_uninterrupted_run(s3, s
 
     storage = Storage(s3)
     StudentWorker(1, False).run(_config(client, "moved", 400, storage=s3), 230)
+    # The stage's end deleted its local copy: the next stage starts from storage alone.
+    assert not (storage.scratch(None) / "runs" / "moved").exists()
     _lose_the_node(storage)
     result = StudentWorker(1, False).run(_config(client, "moved", 400, storage=s3), 400)
 
     assert (result.episodes, result.used) == (400, 400)
     assert client.get_student("toy", "moved").episodes == 400  # each episode counted once
-    local = storage.scratch(None) / "runs" / "moved"
+    stored = _stored(storage, "moved", tmp_path)
     np.testing.assert_array_equal(
-        _competence(RunFolder(local).checkpoint),
-        _competence(RunFolder(straight.run_dir).checkpoint),
+        _competence(stored.checkpoint), _competence(RunFolder(straight.run_dir).checkpoint)
     )
-    rows = RunFolder(local).read_journal()
+    rows = stored.read_journal()
     assert [r["n"] for r in rows] == list(range(1, 401))
     expected = RunFolder(straight.run_dir).read_journal()
     assert [r["task"] for r in rows] == [r["task"] for r in expected]
@@ -148,9 +156,8 @@ def test_a_crash_mid_upload_leaves_the_previous_snapshot_and_the_run_still_ends_
     result = StudentWorker(1, False).run(_config(client, "crashed", 300, storage=s3), 300)
     assert result.replayed == 50  # rows 101..150 came from storage's journal
     assert client.get_student("toy", "crashed").episodes == 300
-    local = storage.scratch(None) / "runs" / "crashed"
     np.testing.assert_array_equal(
-        _competence(RunFolder(local).checkpoint),
+        _competence(_stored(storage, "crashed", tmp_path).checkpoint),
         _competence(RunFolder(straight.run_dir).checkpoint),
     )
     final = storage.read_json(f"runs/crashed/{MANIFEST}")
