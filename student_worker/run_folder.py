@@ -12,7 +12,9 @@ orchestrator, the report and the figures only read them, usually while the run i
     half/, prior.json    first runs only: the K/2 learner and the exported prior
     tb/                  TensorBoard event files of the evaluations
 
-Everything outside this module names those files through a :class:`RunFolder`.
+Everything outside this module names those files through a :class:`RunFolder`. With
+object storage (``classroom run --storage``) a run folder is a local copy that
+:mod:`student_worker.storage` uploads and downloads; the files and their names are the same.
 """
 
 from __future__ import annotations
