@@ -34,6 +34,13 @@ equal, and the toy study gives the same final numbers as an uninterrupted one.
 The one gap: a crash between the very first task's issue and the first checkpoint leaves
 that task outstanding in the teacher (the restarted worker asks for a new first task).
 The worker checkpoints right after receiving the first task to keep the window small.
+
+With object storage (``WorkerConfig.storage``) the run folder is a local copy in this
+node's scratch folder: before it resumes the worker makes it what storage holds, each
+journal row reaches storage before its report, and each checkpoint is uploaded after it
+is written (:mod:`student_worker.storage`), so the run resumes on any node. A stage that
+ends deletes its local copy (storage holds it all; a walker's is about 0.5 GB), so a
+node's disk holds only the runs it is training.
 """
 
 from __future__ import annotations
@@ -56,6 +63,7 @@ from student_worker.kinds import make_learner
 from student_worker.learners import Learner, LearnerSpec, commit_dir, fresh_dir, readable_dir
 from student_worker.run_folder import RunFolder, write_json
 from student_worker.run_state import PendingTask, RunState
+from student_worker.storage import RunStore, Storage
 from teacher_service.threads import limit_threads
 
 __all__ = ["StageResult", "StudentWorker", "WorkerConfig"]
@@ -94,6 +102,10 @@ class WorkerConfig:
     """Classroom teaching: take the student's assessments (its plan in the teacher
     service): the pre-test once pre-training is over, the final one when the run's whole
     budget is spent (see :class:`_Assessments`)."""
+    storage: str | None = None
+    """The experiment's storage URI (:mod:`student_worker.storage`). Then ``run_dir`` and
+    ``init_from`` are names inside it (``runs/<id>``, ``runs/<id>/half``) and the run
+    folder is a local copy in this node's scratch folder."""
 
 
 @dataclass(frozen=True)
@@ -138,6 +150,9 @@ class StudentWorker:
             retain_freed_heap()  # SAC's large temporaries stay mapped (see heap.py)
         self.config: WorkerConfig | None = None
         self.folder = RunFolder(".")
+        self.store: RunStore | None = None
+        """The run in object storage, when the experiment has one."""
+        self.init_from: Path | None = None
 
     def _record_start(self) -> int:
         path = self.folder.worker_record
@@ -169,8 +184,7 @@ class StudentWorker:
 
         started = time.perf_counter()
         self.config = cfg = config
-        self.folder = RunFolder(config.run_dir)
-        self.folder.path.mkdir(parents=True, exist_ok=True)
+        self._open_folder(cfg)
         attempt = self._record_start()
         stop_at = min(stop_at, cfg.budget)
         learner, state = self._restore()
@@ -185,6 +199,10 @@ class StudentWorker:
             stream.close()
         finally:
             client.close()
+        if self.store is not None:  # uploaded at the stage's last checkpoint
+            shutil.rmtree(self.folder.path)
+            if self.init_from is not None:
+                shutil.rmtree(self.init_from.parent)
         return StageResult(
             cfg.student_id,
             state.episodes,
@@ -193,6 +211,23 @@ class StudentWorker:
             time.perf_counter() - started,
             replayed,
         )
+
+    def _open_folder(self, cfg: WorkerConfig) -> None:
+        """The run folder (and a fine-tune's start), local or copied from storage."""
+        self.init_from = None if cfg.init_from is None else Path(cfg.init_from)
+        if cfg.storage is None:
+            self.store = None
+            self.folder = RunFolder(cfg.run_dir)
+            self.folder.path.mkdir(parents=True, exist_ok=True)
+            return
+        storage = Storage(cfg.storage)
+        scratch = storage.scratch(_ray_node_id())
+        self.folder = RunFolder(scratch / cfg.run_dir)
+        self.store = RunStore(storage, self.folder.path.name)
+        self.store.pull(self.folder)
+        if cfg.init_from is not None:  # runs/<first run>/half, copied for this run alone
+            first = RunStore(storage, Path(cfg.init_from).parent.name)
+            self.init_from = first.pull_half(scratch / "init" / self.folder.path.name)
 
     def _restore(self) -> tuple[Learner, RunState]:
         cfg = self.config
@@ -212,10 +247,10 @@ class StudentWorker:
                 tmp.write_text(text)
                 os.replace(tmp, folder.metrics)
             return learner, state
-        if cfg.init_from is not None:
-            source = readable_dir(Path(cfg.init_from))
+        if self.init_from is not None:
+            source = readable_dir(self.init_from)
             if source is None:
-                raise FileNotFoundError(f"fine-tune checkpoint {cfg.init_from} is missing")
+                raise FileNotFoundError(f"fine-tune checkpoint {self.init_from} is missing")
             learner.load_initial(source)
         for path in (folder.journal, folder.metrics):
             path.unlink(missing_ok=True)
@@ -232,6 +267,8 @@ class StudentWorker:
         learner.save(tmp)
         (tmp / RunFolder.STATE).write_text(state.to_json())
         commit_dir(tmp, path)
+        if self.store is not None:
+            self.store.push(self.folder, state.to_dict())
 
 
 class _Loop:
@@ -320,6 +357,8 @@ class _Loop:
             # The row is with the OS before its report goes out (the protocol above).
             line = _journal_line(state.episodes, pending.task_id, pending.task, reward, steps)
             self.journal.append(line)
+            if self.worker.store is not None:
+                self.worker.store.push_row(state.episodes, line)
             self._report(pending.task_id, reward, pending.task)
             self._after_episode()
         self._finish(stop_at)
@@ -331,10 +370,11 @@ class _Loop:
         now = time.monotonic()
         if now - self._progress_at >= PROGRESS_EVERY_S:
             self._progress_at = now
-            write_json(
-                self.worker.folder.progress,
-                {"episodes": state.episodes, "used": state.used, "score": state.score},
-            )
+            folder = self.worker.folder
+            progress = {"episodes": state.episodes, "used": state.used, "score": state.score}
+            write_json(folder.progress, progress)
+            if self.worker.store is not None:
+                self.worker.store.put_file(folder.progress, "progress.json")
         at_milestone = not state.milestone_done and state.used >= (cfg.milestone_at or 0)
         if state.used >= state.next_eval or at_milestone:
             self._evaluate()
