@@ -8,6 +8,11 @@ transitions (the paper's 20M-step runs keep the last 2M), 10k initial uniform-ra
 actions) are kept here too. The 2018 version also learned a V network; twin Q functions
 with target Q functions (Haarnoja et al. 2018b, "SAC: algorithms and applications") are
 its modern equivalent and are used instead.
+
+The matrix products run in bf16 where the hardware multiplies bf16 natively and in fp32
+elsewhere (``precision="auto"``): on the learning-parity benchmark
+(``benchmarks/sac_learning_parity.py``) bf16 learns as fp32 and Stable-Baselines3 do, at
+2-2.5x the speed where it is native.
 """
 
 from __future__ import annotations
@@ -92,8 +97,8 @@ class SACConfig:
     """Clamp of the policy's log standard deviation before exponentiation (numerical
     safety, as in Spinning Up)."""
 
-    precision: Precision = "fp32"
-    """Precision of the matrix products in the gradient steps.
+    precision: Precision = "auto"
+    """Precision of the matrix products in the gradient steps (default ``"auto"``).
 
     ``"bf16"`` runs them in bfloat16 (AMX units on recent Intel CPUs, tensor cores on
     GPUs) while the master weights, the optimiser state, the Q output layer's sum and
