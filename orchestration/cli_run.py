@@ -26,10 +26,43 @@ from importlib import resources
 from pathlib import Path
 from typing import Any
 
-__all__ = ["PAPER_STEPS_PER_CPU_S", "load_preset", "preset_names", "register"]
+__all__ = [
+    "OUR_STEPS_PER_CPU_S",
+    "PAPER_STEPS_PER_CPU_S",
+    "cost_estimate",
+    "load_preset",
+    "preset_names",
+    "register",
+]
 
 PAPER_STEPS_PER_CPU_S = 20_000_000 / (30 * 3600)
 """The paper's cost: one 20M-step run took about 30 hours on one CPU core."""
+
+OUR_STEPS_PER_CPU_S = {"fp32": 154.0, "bf16": 436.0}
+"""Our SAC walker's training speed at the paper's settings, env steps/s on one thread, by
+precision: ``benchmarks/sac_speed.py --settings paper`` on an AMD EPYC with AVX512-BF16
+(2 shared cores, best of 3 rounds; 2026-12-17). An AVX2-only EPYC measured 195 in fp32."""
+
+
+def cost_estimate(units: int, num_cpus: float, sac: dict[str, Any]) -> str:
+    """The CPU-hours of ``units`` walker env steps with our SAC, in the precision that
+    ``sac`` resolves to on this machine, beside the paper's own cost."""
+    from student_worker.sac.config import SACConfig, resolve_precision
+
+    config = SACConfig.from_dict({**SACConfig().to_dict(), **sac})
+    precision = resolve_precision(config).precision
+    ours = units / OUR_STEPS_PER_CPU_S[precision] / 3600 * num_cpus
+    paper = units / PAPER_STEPS_PER_CPU_S / 3600 * num_cpus
+
+    def hours(h: float) -> str:
+        return f"{h:,.{0 if h >= 10 else 1}f}"
+
+    return (
+        f"estimated cost: {hours(ours)} CPU-hours for our SAC in {precision} on this machine "
+        f"({OUR_STEPS_PER_CPU_S[precision]:.0f} env steps/s per CPU at the paper's settings, "
+        f"measured); the paper's code: {hours(paper)} CPU-hours "
+        f"({PAPER_STEPS_PER_CPU_S:.0f} env steps/s, 20M steps in 30 h)"
+    )
 
 
 def preset_names() -> list[str]:
@@ -136,12 +169,7 @@ def run(args: argparse.Namespace) -> int:
     from student_worker.kinds import ENV_STEPS, student_kind
 
     if student_kind(spec.student).unit == ENV_STEPS:  # the paper's cost is per env step
-        cpu_hours = units / PAPER_STEPS_PER_CPU_S / 3600 * spec.resources.num_cpus
-        print(
-            f"estimated cost: {cpu_hours:,.{0 if cpu_hours >= 10 else 1}f} CPU-hours at the "
-            f"paper's {PAPER_STEPS_PER_CPU_S:.0f} env steps/s per CPU (20M steps in 30 h)",
-            file=sys.stderr,
-        )
+        print(cost_estimate(units, spec.resources.num_cpus, spec.sac), file=sys.stderr)
     if spec.classroom is not None:
         print(_assessment_cost(spec, graph), file=sys.stderr)
     if args.dry_run:

@@ -102,7 +102,24 @@ def test_the_walker_classroom_presets_are_costed_by_the_dry_run(capsys):
         assert main(["run", "--preset", f"classroom-walker-{body}", "--dry-run"]) == 0
         captured = capsys.readouterr()
         assert f"'classroom-walker-{body}': walker-{body}" in captured.err
-        assert "estimated cost: 2,040 CPU-hours" in captured.err
+        assert "the paper's code: 2,040 CPU-hours" in captured.err
         assert "plus 34,200 assessment episodes" in captured.err
         assert "elder.short.e07:elder: to 10000000 env steps" in captured.out
         assert "classroom-again-mm.s29:classroom: to 10000000 env steps after" in captured.out
+
+
+def test_the_cost_estimate_uses_our_measured_speed_in_the_precision_this_machine_picks(
+    monkeypatch,
+):
+    from orchestration.cli_run import OUR_STEPS_PER_CPU_S, cost_estimate
+    from student_worker import hardware
+
+    steps = 20_000_000
+    for flags, precision in (({"avx2"}, "fp32"), ({"avx512_bf16"}, "bf16")):
+        monkeypatch.setattr(hardware, "cpu_flags", lambda flags=flags: frozenset(flags))
+        line = cost_estimate(steps, 1.0, {})
+        hours = steps / OUR_STEPS_PER_CPU_S[precision] / 3600
+        assert f"{hours:,.0f} CPU-hours for our SAC in {precision}" in line
+        assert "the paper's code: 30 CPU-hours" in line
+    # An explicit precision wins over the machine's.
+    assert "in fp32" in cost_estimate(steps, 1.0, {"precision": "fp32"})
