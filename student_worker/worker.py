@@ -59,6 +59,7 @@ from typing import Any
 
 import numpy as np
 
+from student_worker.hardware import describe
 from student_worker.kinds import make_learner
 from student_worker.learners import Learner, LearnerSpec, commit_dir, fresh_dir, readable_dir
 from student_worker.run_folder import RunFolder, write_json
@@ -169,6 +170,9 @@ class StudentWorker:
                 "pid": os.getpid(),
                 "host": socket.gethostname(),
                 "node_id": _ray_node_id(),
+                # Which CPU (and bf16 units) this attempt ran on: SAC's "auto" precision
+                # and the floating-point details follow from it.
+                "hardware": describe(),
                 "attempt": attempt,
                 "started": time.time(),
                 **self.config.extra,

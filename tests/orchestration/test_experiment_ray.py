@@ -21,6 +21,8 @@ from typing import Any
 
 import pytest
 
+from student_worker.hardware import cpu_model
+
 ray = pytest.importorskip("ray")
 
 from orchestration.cli_run import load_preset  # noqa: E402
@@ -148,7 +150,9 @@ def test_a_worker_killed_mid_run_resumes_with_the_same_result(tmp_path, referenc
     assert "error" not in box, box.get("error")
     outcome: ExperimentOutcome = box["outcome"]
     assert outcome.ok, outcome.failed
-    assert json.loads((run_dir / "worker.json").read_text())["attempt"] >= 2
+    record = json.loads((run_dir / "worker.json").read_text())
+    assert record["attempt"] >= 2
+    assert record["hardware"].startswith(cpu_model())
     journal = RunFolder(run_dir).read_journal()
     assert [r["n"] for r in journal] == list(range(1, 3001))
     assert len({r["task_id"] for r in journal}) == 3000  # no episode issued twice
