@@ -75,7 +75,9 @@ def check_reward(reward: float, task_id: str) -> float:
         raise ValueError(f"reward must be a number, got {type(reward).__name__}")
     if not math.isfinite(reward):
         raise ValueError(f"reward must be finite, got {reward} (for task {task_id})")
-    return float(reward)
+    # + 0.0 turns -0.0 into 0.0: SQLite stores a REAL -0.0 as 0, so without it a teacher
+    # replayed from the store would differ from the live one in the sign of a zero.
+    return float(reward) + 0.0
 
 
 def check_seed(spec: TeacherSpec) -> None:

@@ -577,3 +577,22 @@ def test_a_newer_database_is_refused_by_name(tmp_path: Path) -> None:
         conn.execute("UPDATE meta SET value = '5' WHERE key = 'schema_version'")
     with pytest.raises(StoreError, match="has schema version 5, this server reads version 4"):
         Store(db)
+
+
+def test_a_negative_zero_reward_restores_as_it_was_served(tmp_path: Path) -> None:
+    """SQLite stores a REAL -0.0 as 0: the registry takes every reward as +0.0 at once, so
+    a restarted student's recent rewards (and teacher) equal the live one's bit for bit."""
+    db = str(tmp_path / "t.db")
+    registry = BlockingRegistry(Store(db))
+    registry.create_classroom(SPEC)
+    registry.add_student("room", "rand", TeacherSpec("random", 2))
+    for _ in range(3):
+        task = registry.sample_task("room", "rand")
+        registry.report_episode("room", "rand", task.task_id, -0.0)
+    live = registry.curriculum("room", "rand", recent_limit=10).recent_rewards
+    registry.close()
+    restarted = BlockingRegistry(Store(db))
+    replayed = restarted.curriculum("room", "rand", recent_limit=10).recent_rewards
+    restarted.close()
+    assert live.tobytes() == replayed.tobytes()
+    assert not np.signbit(live).any()
