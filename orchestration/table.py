@@ -85,9 +85,15 @@ def build_table(reports: list[FolderReport], half_column: bool = True) -> Table:
 LEGEND = (
     "Mean ± std (population, ddof=0) over the finished seeds of the % of test tasks "
     "mastered (of the mean test return in a return column); `*` / `-`: better / worse "
-    "than ALP-GMM in the same column (Welch's t-test, p < 0.05). Second runs (IN-*, "
-    "AGAIN-*) start at K/2, so their K/2 cell is empty."
+    "than ALP-GMM in the same column (Welch's t-test, p < 0.05)."
 )
+SECOND_RUNS_LEGEND = " Second runs (IN-*, AGAIN-*) start at K/2, so their K/2 cell is empty."
+"""Appended to :data:`LEGEND` when the table has second-run rows."""
+
+
+def _legend(table: Table) -> str:
+    second = any(label.startswith(("in-", "again-")) for label in table.rows)
+    return LEGEND + (SECOND_RUNS_LEGEND if second else "")
 
 
 def _latex_cell(c: Cell) -> str:
@@ -106,7 +112,7 @@ def format_report_table(table: Table, fmt: str = "md") -> str:
         for label, row in zip(table.rows, table.cells, strict=True):
             parts = " | ".join(f"{c.text()} | {c.n}" for c in row)
             lines.append(f"| {label} | {parts} |")
-        return "\n".join([*lines, "", LEGEND])
+        return "\n".join([*lines, "", _legend(table)])
     if fmt == "csv":
         buffer = io.StringIO()
         writer = csv.writer(buffer, lineterminator="\n")

@@ -215,3 +215,18 @@ def test_run_scores_read_a_walkers_start_and_end_from_its_metrics(tmp_path):
         "start_return": -22.0,
         "final_return": 42.0,
     }
+
+
+def test_the_legend_speaks_of_second_runs_only_when_the_table_has_them():
+    import numpy as np
+
+    from orchestration.statistics import cell
+    from orchestration.table import SECOND_RUNS_LEGEND, Table
+
+    one = (cell(np.array([1.0, 2.0]), None),)
+    baselines = Table(("% mastered at K",), ("alp-gmm", "random"), (one, one))
+    with_second = Table(("% mastered at K",), ("again-r", "alp-gmm"), (one, one))
+    classroom = Table(("% mastered at K",), ("classroom-again", "alp-gmm"), (one, one))
+    assert SECOND_RUNS_LEGEND not in format_report_table(baselines)
+    assert SECOND_RUNS_LEGEND in format_report_table(with_second)
+    assert SECOND_RUNS_LEGEND not in format_report_table(classroom)
