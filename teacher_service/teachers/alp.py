@@ -15,7 +15,7 @@ vectorised scan of every point, which returns the same neighbour whenever it is 
 nearer than every other point by a relative margin far above round-off. When it is not
 (exact duplicates, e.g. tasks clipped onto a corner of the box, or a near-tie), the
 tree-plus-tail search decides, as before; the tree is built on demand from the same
-points, so it is the tree the rebuild schedule implies. See docs/teacher-algorithms.md.
+points, so it is the tree the rebuild schedule implies. See docs/teachers-in-detail.md.
 """
 
 from __future__ import annotations
