@@ -28,7 +28,7 @@ import sys
 import tempfile
 import threading
 import time
-from collections.abc import Iterator
+from collections.abc import Callable, Iterator
 from concurrent import futures
 from dataclasses import dataclass
 from pathlib import Path
@@ -348,11 +348,14 @@ def run_load(
     episodes: int,
     stagger: int,
     rate: float = 0.0,
+    counters: Callable[[], dict[str, float]] | None = None,
 ):
     """Each student warms up ``warmup`` + a share of ``stagger`` episodes, so that their
     refits (every ``stagger`` = fit_rate episodes) are spread in time as they would be for
     students that did not all start at the same instant. ``rate`` > 0 paces the students
-    to that many reports per second in all (0: as fast as they can)."""
+    to that many reports per second in all (0: as fast as they can). ``counters`` (named
+    CPU seconds, e.g. per server thread) are read when the timed part starts and ends;
+    their differences come back as ``counted_s``."""
     interval_s = n_students / rate if rate > 0 else 0.0
     ctx = mp.get_context("spawn")
     start = ctx.Event()
@@ -380,6 +383,7 @@ def run_load(
     for _ in workers:
         assert out.get(timeout=600)[0] == "ready"
     server_cpu0 = process_tree_cpu_s(server_pid)
+    counted0 = counters() if counters else {}
     t0 = time.perf_counter()
     start.set()
     results: list[tuple[float, bool]] = []
@@ -390,6 +394,7 @@ def run_load(
         client_cpu += cpu
     elapsed = time.perf_counter() - t0
     server_cpu = process_tree_cpu_s(server_pid) - server_cpu0
+    counted = counters() if counters else {}
     for worker in workers:
         worker.join()
     latencies = np.array([r[0] for r in results])
@@ -405,6 +410,11 @@ def run_load(
         "refit_p50_ms": 1e3 * float(np.median(latencies[refit])) if refit.any() else float("nan"),
         "server_us": 1e6 * server_cpu / len(results),
         "client_us": 1e6 * client_cpu / len(results),
+        **(
+            {"counted_s": {k: v - counted0.get(k, 0.0) for k, v in counted.items()}}
+            if counters
+            else {}
+        ),
     }
 
 

@@ -13,6 +13,8 @@ import threading
 from collections.abc import Coroutine
 from typing import Any, TypeVar
 
+from teacher_service.threads import name_os_thread
+
 __all__ = ["LoopThread"]
 
 T = TypeVar("T")
@@ -27,6 +29,7 @@ class LoopThread:
         self.thread.start()
 
     def _run(self) -> None:
+        name_os_thread()
         asyncio.set_event_loop(self.loop)
         self.loop.run_forever()
 

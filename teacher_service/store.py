@@ -55,6 +55,7 @@ import numpy as np
 
 from teacher_service.errors import StoreError
 from teacher_service.teachers.classroom import StoredPrior, stored_prior_from_dict
+from teacher_service.threads import name_os_thread
 
 __all__ = [
     "ASSESS",
@@ -376,6 +377,7 @@ class Store:
 
     def _write_forever(self) -> None:
         """The writer thread: take what is queued, commit it as one batch, repeat."""
+        name_os_thread()
         stopping = False
         while not stopping:
             writes = self._queue.get()

@@ -6,15 +6,19 @@ OTHER_ROOT is a checkout of the code to compare with (e.g. ``git worktree add
 /tmp/base <commit>``); its server runs with this checkout's interpreter and
 ``PYTHONPATH=OTHER_ROOT``. Each round runs, one after the other, the saturated asyncio
 load of ``benchmarks/teacher_service_load.py`` (64 ALP-GMM students, 300 timed episodes
-each, refit worker 1) against this checkout's ``classroom serve``, the other one's, and
-grpc's asyncio echo server, and prints each one's figures. The order rotates from
+each, refit worker 1) against this checkout's ``classroom serve``, the other one's,
+grpc's asyncio echo server, and this checkout's server with ``random`` teachers (the
+service's own machinery, without ALP-GMM's refits and nearest-neighbour searches), and
+prints each one's figures. The order rotates from
 round to round, so that a change of the machine's load falls on every server alike.
 
 Server CPU (user + system, the server and its refit worker processes, from /proc) per
 report is the figure: unlike wall time, it does not grow when other processes take the
 cores. It is printed per round and as the median of the rounds, with the ratios
 this / other and this / echo. ``refit_share`` is the part of it spent fitting GMMs in
-the refit worker: work the echo server has no counterpart for.
+the refit worker: work the echo server has no counterpart for. ``threads`` splits the
+server process's own CPU per report by thread (the event loop, the store's writer, grpc's
+threads), from the OS thread names the service sets.
 """
 
 from __future__ import annotations
@@ -25,6 +29,7 @@ import statistics
 import sys
 import tempfile
 from pathlib import Path
+from typing import Any
 
 ROOT = Path(__file__).resolve().parents[2]
 sys.path.insert(0, str(ROOT))
@@ -43,17 +48,45 @@ def own_cpu_s(pid: int) -> float:
     return (int(fields[11]) + int(fields[12])) / os.sysconf("SC_CLK_TCK")
 
 
-def run_teacher(root: Path) -> dict[str, float]:
-    """The load against one checkout's server; ``refit_share`` is the part of the server's
-    CPU spent in its refit worker process (GMM fits), over the whole run."""
+def thread_cpu_s(pid: int) -> dict[str, float]:
+    """CPU seconds of each named thread group of process ``pid``: its threads by their OS
+    name (``teacher-loop``, ``store-writer``, grpc's own; a pool's numbered threads
+    summed), so that one can see where a report's CPU goes."""
+    groups: dict[str, float] = {}
+    for task in Path(f"/proc/{pid}/task").iterdir():
+        try:
+            name = (task / "comm").read_text().strip().rstrip("0123456789_")
+            fields = (task / "stat").read_text().rsplit(")", 1)[1].split()
+        except FileNotFoundError:  # the thread ended meanwhile
+            continue
+        cpu = (int(fields[11]) + int(fields[12])) / os.sysconf("SC_CLK_TCK")
+        groups[name] = groups.get(name, 0.0) + cpu
+    return groups
+
+
+def run_teacher(root: Path, algorithm: str = "alp-gmm") -> dict[str, Any]:
+    """The load against one checkout's server, and where its CPU went in the timed part:
+    ``refit_share`` is the part spent in its refit worker process (GMM fits), ``threads``
+    the server process's own CPU per report by thread (see :func:`thread_cpu_s`; threads
+    that ended during the run are missing, the kernel forgets them)."""
     db = Path(tempfile.mkdtemp()) / "load.db"
     server, address = bench.start_server(bench.serve_command(db, "--refit-workers", "1"), root)
+
+    def counters() -> dict[str, float]:
+        tree = {"(tree)": bench.process_tree_cpu_s(server.pid), "(own)": own_cpu_s(server.pid)}
+        return {**tree, **thread_cpu_s(server.pid)}
+
     try:
-        bench.setup_classroom(address, SHAPE[0], "alp-gmm")
-        tree0, own0 = bench.process_tree_cpu_s(server.pid), own_cpu_s(server.pid)
-        result = bench.run_load("aio", address, server.pid, *SHAPE)
-        tree, own = bench.process_tree_cpu_s(server.pid) - tree0, own_cpu_s(server.pid) - own0
-        return {**result, "refit_share": (tree - own) / tree}
+        bench.setup_classroom(address, SHAPE[0], algorithm)
+        result = bench.run_load("aio", address, server.pid, *SHAPE, counters=counters)
+        spent = result.pop("counted_s")
+        tree, own = spent.pop("(tree)"), spent.pop("(own)")
+        threads = {
+            name: round(1e6 * cpu / result["reports"], 1)
+            for name, cpu in sorted(spent.items(), key=lambda item: -item[1])
+            if cpu > 0
+        }
+        return {**result, "refit_share": (tree - own) / tree, "threads": threads}
     finally:
         bench.stop_server(server)
 
@@ -77,20 +110,25 @@ def main() -> None:
     print(f"this: {ROOT}  other: {args.other.resolve()}  load shape: {SHAPE}")
     runs = {"this": lambda: run_teacher(ROOT), "other": lambda: run_teacher(args.other)}
     runs["echo"] = run_echo
+    # The service's own machinery (streams, registry, store) under a teacher that does
+    # almost nothing: what ALP-GMM's work (refits, nearest neighbours) adds shows beside it.
+    runs["random"] = lambda: run_teacher(ROOT, "random")
     order = list(runs)
     cpu: dict[str, list[float]] = {name: [] for name in runs}
     for round_ in range(args.rounds):
-        for name in order[round_ % 3 :] + order[: round_ % 3]:
+        turn = round_ % len(order)
+        for name in order[turn:] + order[:turn]:
             result = runs[name]()
             cpu[name].append(result["server_us"])
-            shown = {k: round(v, 2) for k, v in result.items()}
+            shown = {k: v if isinstance(v, dict) else round(v, 2) for k, v in result.items()}
             print(f"round {round_ + 1} {name:5} {shown}  load {os.getloadavg()[0]:.1f}", flush=True)
     median = {name: statistics.median(values) for name, values in cpu.items()}
     print("median server us/report:", {k: round(v, 1) for k, v in median.items()})
     print(
         f"this / other {median['this'] / median['other']:.2f}, "
         f"this / echo {median['this'] / median['echo']:.2f}, "
-        f"other / echo {median['other'] / median['echo']:.2f}"
+        f"other / echo {median['other'] / median['echo']:.2f}, "
+        f"random (this checkout, random teacher) / echo {median['random'] / median['echo']:.2f}"
     )
 
 

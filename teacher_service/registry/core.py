@@ -59,6 +59,7 @@ from teacher_service.store import Store, StudentRow
 from teacher_service.teachers import needs_classroom, needs_prior, teacher_hyperparameters
 from teacher_service.teachers.classroom import StoredPrior
 from teacher_service.teachers.prior import Prior
+from teacher_service.threads import name_os_thread
 
 __all__ = ["BLOCKING_THREADS", "LoadStatus", "Registry", "Watch"]
 
@@ -108,7 +109,9 @@ class Registry:
         self.limits = limits or Limits()
         self.refit_pool = refit_pool
         self.durability = Durability(store)
-        self._blocking = ThreadPoolExecutor(BLOCKING_THREADS, thread_name_prefix="teacher-blocking")
+        self._blocking = ThreadPoolExecutor(
+            BLOCKING_THREADS, thread_name_prefix="teacher-blocking", initializer=name_os_thread
+        )
         self.episodes = Episodes(self.durability, self.limits, self._blocking)
         self._catalogue = asyncio.Lock()
         self._classrooms: dict[str, ClassroomSpec] = {}

@@ -46,6 +46,7 @@ from teacher_service.store import (
 )
 from teacher_service.teachers import decode_state
 from teacher_service.teachers.gmm_fit import Fitter
+from teacher_service.threads import name_os_thread
 
 __all__ = ["Loader", "restore"]
 
@@ -166,7 +167,9 @@ class Loader:
         listed as unavailable, and every request for it fails with
         :class:`DataLossError` and this reason; the other students are served."""
         self._loading: dict[Ids, asyncio.Future[Student | None]] = {}
-        self._thread = ThreadPoolExecutor(1, thread_name_prefix="teacher-load")
+        self._thread = ThreadPoolExecutor(
+            1, thread_name_prefix="teacher-load", initializer=name_os_thread
+        )
         self.closed = False
 
     def __contains__(self, ids: Ids) -> bool:
