@@ -55,6 +55,7 @@ import platform
 import shutil
 import sys
 import time
+from collections.abc import Sequence
 from dataclasses import asdict, dataclass, field, replace
 from pathlib import Path
 from typing import Any
@@ -90,6 +91,9 @@ class Stage:
     task: dict[str, float] | None = None
     """``reset(options=...)`` of every episode (StumpTracks), or None."""
     seed_per_variant: dict[str, tuple[int, ...]] = field(default_factory=dict)
+    baseline: tuple[str, str] | None = None
+    """(stage, variant) whose runs the table and plot show beside this stage's: the
+    stumps stage has no SB3 runs and is held against ours on BipedalWalker-v3."""
 
 
 STAGES: dict[str, Stage] = {
@@ -109,6 +113,7 @@ STAGES: dict[str, Stage] = {
         gamma=0.98, tau=0.02, train_freq=64, gradient_steps=64, learning_starts=10_000,
         variants=("ours-fp32-default", "ours-fp32-short"),
         task={"stump_height": 0.0, "stump_spacing": 6.0},
+        baseline=("walker", "ours-fp32"),
     ),
 }  # fmt: skip
 
@@ -395,8 +400,11 @@ def load_runs(out: Path) -> list[dict[str, Any]]:
     return [json.loads(p.read_text()) for p in sorted((out / "runs").glob("*.json"))]
 
 
-def checkpoint_table(stage: Stage, runs: list[dict[str, Any]]) -> list[str]:
-    """Markdown: mean ± std per variant at each evaluation, Welch's p against SB3."""
+def checkpoint_table(
+    stage: Stage, runs: list[dict[str, Any]], baseline: Sequence[dict[str, Any]] = ()
+) -> list[str]:
+    """Markdown: mean ± std per variant at each evaluation, Welch's p against SB3; the
+    ``baseline`` runs (see :attr:`Stage.baseline`) in a column of their own."""
     from orchestration.statistics import welch_p
 
     variants = [v for v in stage.variants if any(r["variant"] == v for r in runs)]
@@ -405,6 +413,10 @@ def checkpoint_table(stage: Stage, runs: list[dict[str, Any]]) -> list[str]:
     for v in variants:
         curves = [[e[1] for e in r["evals"]] for r in runs if r["variant"] == v]
         values[v] = curves
+    if baseline and stage.baseline is not None:
+        label = f"{stage.baseline[1]} on {STAGES[stage.baseline[0]].env_id}"
+        values[label] = [[e[1] for e in r["evals"]] for r in baseline]
+        variants.append(label)
     n_points = max(len(c) for cs in values.values() for c in cs)
     head = "| steps | " + " | ".join(variants) + " |"
     tests = [v for v in variants if v != REFERENCE and REFERENCE in variants]
@@ -432,18 +444,23 @@ def checkpoint_table(stage: Stage, runs: list[dict[str, Any]]) -> list[str]:
     return lines
 
 
-def plot(stage: Stage, runs: list[dict[str, Any]], path: Path) -> None:
+def plot(
+    stage: Stage, runs: list[dict[str, Any]], path: Path, baseline: Sequence[dict[str, Any]] = ()
+) -> None:
     import matplotlib
 
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
 
     fig, ax = plt.subplots(figsize=(8, 4.5))
-    for i, v in enumerate(stage.variants):
-        group = [r for r in runs if r["variant"] == v and r["evals"]]
+    groups = [(v, f"C{i}", [r for r in runs if r["variant"] == v and r["evals"]])
+              for i, v in enumerate(stage.variants)]  # fmt: skip
+    if baseline and stage.baseline is not None:
+        label = f"{stage.baseline[1]} on {STAGES[stage.baseline[0]].env_id}"
+        groups.append((label, "0.45", [r for r in baseline if r["evals"]]))
+    for v, color, group in groups:
         if not group:
             continue
-        color = f"C{i}"
         for r in group:
             e = np.array(r["evals"], dtype=float)
             ax.plot(e[:, 0], e[:, 1], color=color, lw=0.8, alpha=0.5)
@@ -454,7 +471,12 @@ def plot(stage: Stage, runs: list[dict[str, Any]], path: Path) -> None:
         ax.fill_between(steps, curves.min(0), curves.max(0), color=color, alpha=0.15)
     ax.set_xlabel("environment steps")
     ax.set_ylabel("deterministic test return")
-    ax.set_title(f"SAC on {stage.env_id}: ours vs Stable-Baselines3 (band: min-max of seeds)")
+    against = (
+        "Stable-Baselines3"
+        if stage.baseline is None
+        else "ours on " + (STAGES[stage.baseline[0]].env_id)
+    )
+    ax.set_title(f"SAC on {stage.env_id}: ours vs {against} (band: min-max of seeds)")
     ax.legend(loc="lower right", fontsize=8)
     ax.grid(alpha=0.3)
     fig.tight_layout()
@@ -477,7 +499,11 @@ def report(out: Path, stages: list[Stage]) -> str:
         if not group:
             continue
         lines += [f"## {stage.name}: {stage.env_id}", ""]
-        lines += checkpoint_table(stage, group)
+        baseline = []
+        if stage.baseline is not None:
+            other, variant = stage.baseline
+            baseline = [r for r in runs if r["stage"] == other and r["variant"] == variant]
+        lines += checkpoint_table(stage, group, baseline)
         lines += ["", "| run | evals | last test return | best | wall s | resumes | done |"]
         lines += ["|---|---|---|---|---|---|---|"]
         for r in sorted(group, key=lambda r: (r["variant"], r["seed"])):
@@ -487,7 +513,7 @@ def report(out: Path, stages: list[Stage]) -> str:
                 f"| {max(vals):.1f} | {r['wall_s']:.0f} | {r['resumes']} | {r['done']} |"
             )
         lines.append("")
-        plot(stage, group, out / f"{stage.name}.png")
+        plot(stage, group, out / f"{stage.name}.png", baseline)
         lines += [f"![{stage.name}]({stage.name}.png)", ""]
     text = "\n".join(lines)
     (out / "summary.md").write_text(text)

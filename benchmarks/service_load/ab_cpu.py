@@ -1,6 +1,6 @@
 """Server CPU per ALP-GMM report: this checkout against another, and the asyncio echo.
 
-    .venv/bin/python benchmarks/service_load/ab_cpu.py OTHER_ROOT [--rounds 3]
+    .venv/bin/python benchmarks/service_load/ab_cpu.py OTHER_ROOT [--rounds 3] [--rate R]
 
 OTHER_ROOT is a checkout of the code to compare with (e.g. ``git worktree add
 /tmp/base <commit>``); its server runs with this checkout's interpreter and
@@ -64,7 +64,7 @@ def thread_cpu_s(pid: int) -> dict[str, float]:
     return groups
 
 
-def run_teacher(root: Path, algorithm: str = "alp-gmm") -> dict[str, Any]:
+def run_teacher(root: Path, algorithm: str = "alp-gmm", rate: float = 0.0) -> dict[str, Any]:
     """The load against one checkout's server, and where its CPU went in the timed part:
     ``refit_share`` is the part spent in its refit worker process (GMM fits), ``threads``
     the server process's own CPU per report by thread (see :func:`thread_cpu_s`; threads
@@ -78,7 +78,7 @@ def run_teacher(root: Path, algorithm: str = "alp-gmm") -> dict[str, Any]:
 
     try:
         bench.setup_classroom(address, SHAPE[0], algorithm)
-        result = bench.run_load("aio", address, server.pid, *SHAPE, counters=counters)
+        result = bench.run_load("aio", address, server.pid, *SHAPE, rate, counters=counters)
         spent = result.pop("counted_s")
         tree, own = spent.pop("(tree)"), spent.pop("(own)")
         threads = {
@@ -91,10 +91,10 @@ def run_teacher(root: Path, algorithm: str = "alp-gmm") -> dict[str, Any]:
         bench.stop_server(server)
 
 
-def run_echo() -> dict[str, float]:
+def run_echo(rate: float = 0.0) -> dict[str, float]:
     echo, address = bench.start_echo("aio")
     try:
-        return bench.run_load("aio", address, echo.pid, *SHAPE)
+        return bench.run_load("aio", address, echo.pid, *SHAPE, rate)
     finally:
         echo.terminate()
         echo.wait(30)
@@ -104,26 +104,39 @@ def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     parser.add_argument("other", type=Path, help="the checkout to compare with")
     parser.add_argument("--rounds", type=int, default=3)
+    parser.add_argument(
+        "--rate",
+        type=float,
+        default=0.0,
+        help="reports per second in all, paced (an offered load: compare p99); 0 saturates",
+    )
     args = parser.parse_args()
     limit_threads(1, include_torch=False)
     print(describe())
-    print(f"this: {ROOT}  other: {args.other.resolve()}  load shape: {SHAPE}")
-    runs = {"this": lambda: run_teacher(ROOT), "other": lambda: run_teacher(args.other)}
-    runs["echo"] = run_echo
+    print(f"this: {ROOT}  other: {args.other.resolve()}  load shape: {SHAPE}  rate: {args.rate}")
+    rate = args.rate
+    runs = {
+        "this": lambda: run_teacher(ROOT, rate=rate),
+        "other": lambda: run_teacher(args.other, rate=rate),
+    }
+    runs["echo"] = lambda: run_echo(rate)
     # The service's own machinery (streams, registry, store) under a teacher that does
     # almost nothing: what ALP-GMM's work (refits, nearest neighbours) adds shows beside it.
-    runs["random"] = lambda: run_teacher(ROOT, "random")
+    runs["random"] = lambda: run_teacher(ROOT, "random", rate)
     order = list(runs)
     cpu: dict[str, list[float]] = {name: [] for name in runs}
+    p99: dict[str, list[float]] = {name: [] for name in runs}
     for round_ in range(args.rounds):
         turn = round_ % len(order)
         for name in order[turn:] + order[:turn]:
             result = runs[name]()
             cpu[name].append(result["server_us"])
+            p99[name].append(result["p99_ms"])
             shown = {k: v if isinstance(v, dict) else round(v, 2) for k, v in result.items()}
             print(f"round {round_ + 1} {name:5} {shown}  load {os.getloadavg()[0]:.1f}", flush=True)
     median = {name: statistics.median(values) for name, values in cpu.items()}
     print("median server us/report:", {k: round(v, 1) for k, v in median.items()})
+    print("median p99 ms:", {k: round(statistics.median(v), 1) for k, v in p99.items()})
     print(
         f"this / other {median['this'] / median['other']:.2f}, "
         f"this / echo {median['this'] / median['echo']:.2f}, "
