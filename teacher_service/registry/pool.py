@@ -72,12 +72,16 @@ class Pools:
         self._unreadable: dict[str, set[str]] = {}
         """Students whose stored pool row cannot be read: they stay out of the pool
         (and cannot join again: their row is kept for a person to repair)."""
+        self._elders: dict[tuple[str, str], Elder] = {}
+        """Each member's elder, parsed once (when read from the store, or when it
+        joined), for the students that freeze the pool."""
         for cid, position, sid, kind, episodes, elder in rows:
             if cid not in reward_ranges:
                 continue  # its classroom row is gone (cannot happen through the service)
             self._next[cid] = max(self._next.get(cid, 0), position + 1)
             try:
                 member = _member(sid, kind, position, episodes, elder, reward_ranges[cid])
+                self._elders[cid, sid] = Elder.from_dict(elder)
             except (KeyError, TypeError, ValueError):
                 log.error(
                     "the pool of classroom %r has an unreadable elder %r at position %d; "
@@ -102,6 +106,8 @@ class Pools:
     def forget(self, classroom_id: str) -> None:
         for table in (self._pools, self._next, self._unreadable):
             table.pop(classroom_id, None)
+        for key in [key for key in self._elders if key[0] == classroom_id]:
+            del self._elders[key]
 
     def join(self, student: Student, elder: Elder) -> tuple[PoolMember, Op]:
         """Append ``student`` as an elder; the store operation to commit with it."""
@@ -120,6 +126,9 @@ class Pools:
             student.classroom.reward_range,
         )
         members.append(member)
+        # As read back from the store, so that a student frozen now and one rebuilt from
+        # the file after a restart hold the very same elders.
+        self._elders[cid, member.student_id] = Elder.from_dict(data)
         student.in_pool = True
         op = Store.op_join_pool(
             cid, member.position, member.student_id, kind, member.episodes, data
@@ -153,9 +162,8 @@ class Pools:
                 f"{pretrain_episodes} (this student's pretrain_episodes); theirs were at "
                 f"{episodes}: their profiles would not be comparable"
             )
-        return FrozenPool(
-            tuple(sorted(wanted)), tuple(Elder.from_dict(m.elder) for m in comparable)
-        )
+        elders = tuple(self._elders[classroom_id, m.student_id] for m in comparable)
+        return FrozenPool(tuple(sorted(wanted)), elders)
 
 
 def elder_of(student: Student) -> Elder:

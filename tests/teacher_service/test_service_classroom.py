@@ -274,3 +274,30 @@ def test_an_unreadable_pool_row_is_left_out_and_later_elders_still_join(tmp_path
             client.add_to_pool("room", "a")
         assert train_elder(client, "room", "c", 0, seed=4).joined_pool
         assert [(m.student_id, m.position) for m in client.pool("room")] == [("b", 1), ("c", 2)]
+
+
+def test_an_elder_with_a_damaged_prior_is_left_out_before_a_student_freezes_the_pool(
+    tmp_path,
+) -> None:
+    """Its profiles still read, but not its curriculum: the elder is left out when the
+    pool is read back (not found broken later, by the AddStudent that would freeze it)."""
+    import json
+    import sqlite3
+
+    db = str(tmp_path / "pool.db")
+    with running_service(db=db) as (_, client):
+        client.create_classroom("room", LOW, HIGH, reward_range=REWARDS)
+        for name, kind in (("a", 0), ("b", 0)):
+            assert train_elder(client, "room", name, kind, seed=3).joined_pool
+    with sqlite3.connect(db) as conn:
+        (stored,) = conn.execute("SELECT elder FROM pool WHERE student_id = 'a'").fetchone()
+        elder = json.loads(stored)
+        elder["prior"] = {"gmms": "not a list"}
+        conn.execute("UPDATE pool SET elder = ? WHERE student_id = 'a'", (json.dumps(elder),))
+    with running_service(db=db) as (_, client):
+        assert [m.student_id for m in client.pool("room")] == ["b"]
+        client.add_student(
+            "room", "new", "classroom-again", seed=5, hyperparameters=NEW_STUDENT, from_pool=()
+        )
+        choice = client.curriculum("room", "new").classroom_choice
+        assert choice is not None and choice.elders == ("b",)
