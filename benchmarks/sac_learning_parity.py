@@ -11,9 +11,11 @@ settings, applied identically to both libraries (``STAGES`` below):
   random actions until then), automatic entropy; 2 seeds, evaluated every 15k steps on
   5 episodes. (RL Zoo adds gSDE with ``log_std_init=-3`` for this env; neither library
   uses it here, so that both run plain SAC.)
-* ``stumps``: ours alone, the ``walker`` settings on ``StumpTracks-v0`` with a flat task
-  (stump height 0, spacing 6), one seed per walker body (default, short). Same physics as
-  BipedalWalker-v3, so it must learn alike.
+* ``stumps``: ours, the ``walker`` settings on ``StumpTracks-v0`` with a flat task
+  (stump height 0, spacing 6), one seed per walker body (default, short), shown beside
+  ours on BipedalWalker-v3 (the default body is that walker, on flatter ground). SB3 runs
+  the short body too (``sb3-short``): the short legs make it the slowest to learn, and
+  the same budget in the reference library tells our SAC from the body.
 
 Variants: ``sb3`` (the reference), ``ours-fp32``, and ``ours-bf16`` where bf16 is native
 (AMX / AVX512-BF16 on the CPU, or ``--device cuda``; see :mod:`student_worker.hardware`).
@@ -111,7 +113,8 @@ STAGES: dict[str, Stage] = {
         "stumps", "StumpTracks-v0", steps=150_000, eval_every=15_000, eval_episodes=5,
         seeds=(0,), hidden=(400, 300), lr=7.3e-4, batch_size=256, buffer_size=300_000,
         gamma=0.98, tau=0.02, train_freq=64, gradient_steps=64, learning_starts=10_000,
-        variants=("ours-fp32-default", "ours-fp32-short"),
+        # SB3 on the short body too: a diagnostic, since that body learns the slowest.
+        variants=("ours-fp32-default", "ours-fp32-short", "sb3-short"),
         task={"stump_height": 0.0, "stump_spacing": 6.0},
         baseline=("walker", "ours-fp32"),
     ),
@@ -157,7 +160,16 @@ def make_env(stage: Stage, variant: str) -> gym.Env[Any, Any]:
         import student_worker.envs  # noqa: F401  (registers StumpTracks-v0)
 
         kwargs["walker"] = variant.rsplit("-", 1)[-1]
-    return gym.make(stage.env_id, **kwargs)
+    env = gym.make(stage.env_id, **kwargs)
+    if stage.task is not None:
+        # Kept across resets: SB3 resets its env without options.
+        env.unwrapped.set_task(**stage.task)  # type: ignore[attr-defined]
+    return env
+
+
+def is_sb3(variant: str) -> bool:
+    """``sb3`` or ``sb3-<walker body>``: Stable-Baselines3's SAC; every other variant is ours."""
+    return variant.split("-", 1)[0] == REFERENCE
 
 
 def evaluate(stage: Stage, variant: str, act: Any) -> float:
@@ -262,7 +274,7 @@ def run(spec: RunSpec) -> dict[str, Any]:
         progress["hardware"] = describe(spec.device)
         progress["torch_threads"] = 1
         ckpt = Path(spec.state) / spec.key
-        train = _train_sb3 if spec.variant == REFERENCE else _train_ours
+        train = _train_sb3 if is_sb3(spec.variant) else _train_ours
         train(spec, progress, ckpt, result_path)
     return progress
 
@@ -537,7 +549,7 @@ def plan(args: argparse.Namespace) -> tuple[list[Stage], list[RunSpec]]:
             if "bf16" not in v or bf16_is_native(args.device) or args.force_bf16
         ]
         if args.no_sb3:
-            variants = [v for v in variants if v != REFERENCE]
+            variants = [v for v in variants if not is_sb3(v)]
         # Seed-major order: a partial benchmark has every variant at the same seeds.
         for seed in stage.seeds:
             for v in variants:

@@ -93,3 +93,14 @@ def test_runs_patterns_select_the_runs_of_the_plan():
     assert "pendulum.sb3.s0" in keys and "walker.sb3.s1" in keys and "walker.ours-fp32.s1" in keys
     assert not any(k.startswith("walker.") and k.endswith(".s0") for k in keys)
     assert "pendulum.ours-fp32.s0" not in keys
+
+
+def test_stumps_envs_carry_their_body_and_the_flat_task_for_both_libraries():
+    """SB3 resets its env without options, so the stage's task is set on the env itself."""
+    stage = parity.STAGES["stumps"]
+    assert parity.is_sb3("sb3-short") and not parity.is_sb3("ours-fp32-short")
+    for variant, body in (("sb3-short", "short"), ("ours-fp32-default", "default")):
+        env = parity.make_env(stage, variant).unwrapped
+        env.reset(seed=0)
+        assert env.walker_name == body
+        assert (env.stump_height, env.stump_spacing) == (0.0, 6.0)
