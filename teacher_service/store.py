@@ -56,6 +56,7 @@ import numpy as np
 from teacher_service.errors import StoreError
 from teacher_service.teachers.classroom import StoredPrior, stored_prior_from_dict
 from teacher_service.threads import name_os_thread
+from teacher_service.wal_checkpointer import CHECKPOINT_EVERY_S, WalCheckpointer
 
 __all__ = [
     "ASSESS",
@@ -211,7 +212,13 @@ _STOP = None
 class Store:
     """The SQLite file (or ``":memory:"``) of one teacher service."""
 
-    def __init__(self, path: str = ":memory:", sync: str = "normal", max_batch: int = 4096):
+    def __init__(
+        self,
+        path: str = ":memory:",
+        sync: str = "normal",
+        max_batch: int = 4096,
+        checkpoint_every_s: float = CHECKPOINT_EVERY_S,
+    ):
         if sync not in SYNC_MODES:
             raise ValueError(f"sync must be one of {SYNC_MODES}, got {sync!r}")
         self.path = path
@@ -222,6 +229,9 @@ class Store:
             self._conn = sqlite3.connect(path, isolation_level=None, check_same_thread=False)
             self._conn.execute("PRAGMA journal_mode=WAL")
             self._conn.execute(f"PRAGMA synchronous={sync.upper()}")
+            # Checkpoints run on a thread of their own, not inside a commit that every
+            # waiting report would wait for (teacher_service/wal_checkpointer.py).
+            self._conn.execute("PRAGMA wal_autocheckpoint=0")
             self._conn.executescript(_SCHEMA)
             self._check_schema()
             # Reads (the registry loading students, possibly while the service already
@@ -248,6 +258,9 @@ class Store:
         self._writer = threading.Thread(target=self._write_forever, name="store-writer")
         self._writer.daemon = True  # a killed server loses nothing acknowledged anyway
         self._writer.start()
+        self._checkpointer = (
+            None if path == ":memory:" else WalCheckpointer(path, checkpoint_every_s)
+        )
 
     def _check_schema(self) -> None:
         row = self._conn.execute("SELECT value FROM meta WHERE key='schema_version'").fetchone()
@@ -444,6 +457,8 @@ class Store:
             self._closed = True
             self._queue.put(_STOP)
         self._writer.join()
+        if self._checkpointer is not None:
+            self._checkpointer.close()
         if self._read_conn is not self._conn:
             self._read_conn.close()
         self._conn.close()

@@ -257,14 +257,19 @@ def test_train_elder_helper_reports_the_join() -> None:
         assert [m.student_id for m in client.pool("room")] == ["e"]
 
 
+def stored_pool_of_elders(db: str, kinds: dict[str, int]) -> None:
+    """A service file whose classroom "room" holds toy elders of ``kinds`` (name: kind)."""
+    with running_service(db=db) as (_, client):
+        client.create_classroom("room", LOW, HIGH, reward_range=REWARDS)
+        for name, kind in kinds.items():
+            assert train_elder(client, "room", name, kind, seed=3).joined_pool
+
+
 def test_an_unreadable_pool_row_is_left_out_and_later_elders_still_join(tmp_path) -> None:
     import sqlite3
 
     db = str(tmp_path / "pool.db")
-    with running_service(db=db) as (_, client):
-        client.create_classroom("room", LOW, HIGH, reward_range=REWARDS)
-        for name, kind in (("a", 0), ("b", 2)):
-            assert train_elder(client, "room", name, kind, seed=3).joined_pool
+    stored_pool_of_elders(db, {"a": 0, "b": 2})
     with sqlite3.connect(db) as conn:
         conn.execute("UPDATE pool SET elder = '{not json' WHERE student_id = 'a'")
     with running_service(db=db) as (_, client):
@@ -285,10 +290,7 @@ def test_an_elder_with_a_damaged_prior_is_left_out_before_a_student_freezes_the_
     import sqlite3
 
     db = str(tmp_path / "pool.db")
-    with running_service(db=db) as (_, client):
-        client.create_classroom("room", LOW, HIGH, reward_range=REWARDS)
-        for name, kind in (("a", 0), ("b", 0)):
-            assert train_elder(client, "room", name, kind, seed=3).joined_pool
+    stored_pool_of_elders(db, {"a": 0, "b": 0})
     with sqlite3.connect(db) as conn:
         (stored,) = conn.execute("SELECT elder FROM pool WHERE student_id = 'a'").fetchone()
         elder = json.loads(stored)
