@@ -279,6 +279,23 @@ def run(spec: RunSpec) -> dict[str, Any]:
     return progress
 
 
+def _first_evaluation(spec: RunSpec, progress: dict[str, Any], steps: int, act: Any) -> None:
+    """The evaluation at step 0 of a run that starts there. A run resumed from a checkpoint
+    whose results file is gone cannot redo the evaluations before it: it says so (in the
+    log and in the file) instead of scoring the resumed policy as step 0."""
+    if progress["evals"]:
+        return
+    if steps == 0:
+        progress["evals"].append([0, evaluate(spec.stage, spec.variant, act)])
+        return
+    progress["evaluations_lost_before"] = steps
+    print(
+        f"{spec.key}: resumed at {steps} steps without its results file: the evaluations "
+        "before that are lost (they are in the log of the earlier session)",
+        flush=True,
+    )
+
+
 def _save_progress(progress: dict[str, Any], path: Path, started: float, base: float) -> None:
     progress["wall_s"] = base + time.perf_counter() - started
     _write_json(path, progress)
@@ -307,8 +324,7 @@ def _train_ours(spec: RunSpec, progress: dict[str, Any], ckpt: Path, path: Path)
     def act_test(obs: np.ndarray) -> np.ndarray:
         return agent.act(obs, deterministic=True)
 
-    if not progress["evals"]:
-        progress["evals"].append([0, evaluate(stage, spec.variant, act_test)])
+    _first_evaluation(spec, progress, agent.env_steps, act_test)
     while agent.env_steps < stage.steps:
         # Each episode's reset seed derives from (run seed, episode index): a resumed run
         # replays the same tracks and noise as an uninterrupted one.
@@ -379,8 +395,7 @@ def _train_sb3(spec: RunSpec, progress: dict[str, Any], ckpt: Path, path: Path) 
     def act_test(obs: np.ndarray) -> np.ndarray:
         return model.predict(obs, deterministic=True)[0]
 
-    if not progress["evals"]:
-        progress["evals"].append([0, evaluate(stage, spec.variant, act_test)])
+    _first_evaluation(spec, progress, model.num_timesteps, act_test)
     while model.num_timesteps < stage.steps:
         # SB3 collects whole ``train_freq`` rollouts, so a chunk may overshoot the next
         # evaluation point by up to ``train_freq - 1`` steps; the real count is recorded.

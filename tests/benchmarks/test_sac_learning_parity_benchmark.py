@@ -104,3 +104,27 @@ def test_stumps_envs_carry_their_body_and_the_flat_task_for_both_libraries():
         env.reset(seed=0)
         assert env.walker_name == body
         assert (env.stump_height, env.stump_spacing) == (0.0, 6.0)
+
+
+def test_a_resume_without_its_results_file_does_not_score_the_resumed_policy_as_step_0(
+    tmp_path, monkeypatch
+):
+    calls = {"n": 0}
+    real_evaluate = parity.evaluate
+
+    def evaluate_then_crash(*args, **kwargs):
+        calls["n"] += 1
+        if calls["n"] == 3:
+            raise KeyboardInterrupt
+        return real_evaluate(*args, **kwargs)
+
+    monkeypatch.setattr(parity, "evaluate", evaluate_then_crash)
+    with pytest.raises(KeyboardInterrupt):
+        parity.run(_spec(tmp_path, "cut"))
+    monkeypatch.setattr(parity, "evaluate", real_evaluate)
+    (tmp_path / "cut/runs/walker.ours-fp32.s0.json").unlink()  # lost; the checkpoint is kept
+
+    resumed = parity.run(_spec(tmp_path, "cut"))
+    assert resumed["done"]
+    assert resumed["evaluations_lost_before"] > 300  # the checkpoint after the 300 evaluation
+    assert [steps for steps, _ in resumed["evals"]] == [600]
