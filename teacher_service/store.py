@@ -83,6 +83,9 @@ ASSESS = 2
 ASSESSMENT_KINDS = ("pretest", "final")
 """An assessment event's kind is stored as its index here plus one (``next_n``)."""
 SYNC_MODES = ("normal", "full")
+WRITER_BUSY_TIMEOUT_S = 30.0
+"""How long a commit waits for the file's write lock before it fails (and the service
+stops): far longer than the WAL checkpointer ever holds it."""
 
 _SCHEMA = """
 CREATE TABLE IF NOT EXISTS meta (key TEXT PRIMARY KEY, value TEXT NOT NULL);
@@ -225,8 +228,16 @@ class Store:
         self.sync = sync
         self.max_batch = max_batch
         self._owner = None if path == ":memory:" else _take_ownership(path)
+        opened: list[sqlite3.Connection] = []
+        self._checkpointer: WalCheckpointer | None = None
         try:
-            self._conn = sqlite3.connect(path, isolation_level=None, check_same_thread=False)
+            # The writer waits long for the file's lock: the only other writer of this
+            # file is the checkpointer's RESTART, which gives up within its own short
+            # timeout (teacher_service/wal_checkpointer.py); a commit must not fail for it.
+            self._conn = sqlite3.connect(
+                path, timeout=WRITER_BUSY_TIMEOUT_S, isolation_level=None, check_same_thread=False
+            )
+            opened.append(self._conn)
             self._conn.execute("PRAGMA journal_mode=WAL")
             self._conn.execute(f"PRAGMA synchronous={sync.upper()}")
             # Checkpoints run on a thread of their own, not inside a commit that every
@@ -237,16 +248,19 @@ class Store:
             # Reads (the registry loading students, possibly while the service already
             # writes) use a connection of their own: they see committed data only and
             # never interleave with a write transaction. ":memory:" is one connection.
-            self._read_conn = (
-                self._conn
-                if path == ":memory:"
-                else sqlite3.connect(path, isolation_level=None, check_same_thread=False)
-            )
-        except sqlite3.Error as error:
+            self._read_conn = self._conn
+            if path != ":memory:":
+                self._read_conn = sqlite3.connect(
+                    path, isolation_level=None, check_same_thread=False
+                )
+                opened.append(self._read_conn)
+                self._checkpointer = WalCheckpointer(path, checkpoint_every_s)
+        except BaseException as error:
+            for conn in opened:
+                conn.close()
             self._release_ownership()
-            raise StoreError(f"cannot open the database {path!r}: {error}") from error
-        except BaseException:
-            self._release_ownership()
+            if isinstance(error, sqlite3.Error):
+                raise StoreError(f"cannot open the database {path!r}: {error}") from error
             raise
         self._queue: queue.SimpleQueue[list[_Write] | None] = queue.SimpleQueue()
         self._from_loops: dict[asyncio.AbstractEventLoop, list[_Write]] = {}
@@ -258,9 +272,6 @@ class Store:
         self._writer = threading.Thread(target=self._write_forever, name="store-writer")
         self._writer.daemon = True  # a killed server loses nothing acknowledged anyway
         self._writer.start()
-        self._checkpointer = (
-            None if path == ":memory:" else WalCheckpointer(path, checkpoint_every_s)
-        )
 
     def _check_schema(self) -> None:
         row = self._conn.execute("SELECT value FROM meta WHERE key='schema_version'").fetchone()

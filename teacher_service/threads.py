@@ -8,10 +8,7 @@ each spawned a full pool. Entry points (CLI commands, benchmarks, Ray actors, te
 
 from __future__ import annotations
 
-import ctypes
-import ctypes.util
 import os
-import sys
 import threading
 
 from threadpoolctl import threadpool_limits
@@ -48,19 +45,18 @@ def limit_threads(num_threads: int = 1, include_torch: bool = True) -> None:
             pass
 
 
-_PR_SET_NAME = 15
-_libc = ctypes.CDLL(ctypes.util.find_library("c")) if sys.platform == "linux" else None
-
-
 def name_os_thread() -> None:
-    """Give the calling thread its Python name at the OS level too (Linux; elsewhere a no-op).
+    """Give the calling thread its Python name at the OS level too (Linux; elsewhere, or
+    if the kernel refuses, nothing happens).
 
     Python 3.11 leaves every thread named after the process, so ``top -H``, ``py-spy`` and
     ``/proc/PID/task/*/comm`` could not tell the server's event loop from its store writer;
     ``benchmarks/service_load/ab_cpu.py`` reads the names to split the CPU per thread. The
     kernel keeps the first 15 bytes.
     """
-    if _libc is None:
-        return
-    name = threading.current_thread().name.encode()[:15]
-    _libc.prctl(_PR_SET_NAME, ctypes.c_char_p(name), 0, 0, 0)
+    comm = f"/proc/self/task/{threading.get_native_id()}/comm"
+    try:
+        with open(comm, "wb") as file:
+            file.write(threading.current_thread().name.encode()[:15])
+    except OSError:  # not Linux, or /proc not mounted: the name is only a convenience
+        pass

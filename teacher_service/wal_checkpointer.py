@@ -16,6 +16,10 @@ restarted from its beginning only after a checkpoint has copied all of it, which
 a load that never pauses may not happen; once the log holds :data:`RESTART_FRAMES`
 pages, a ``RESTART`` checkpoint holds the writer back for the few pages left and
 restarts it, so the file stays bounded at the price of one short wait every 64 MiB.
+While a RESTART waits for readers to leave the log it holds the write lock, so it gives
+up after :data:`BUSY_TIMEOUT_S` (a reader that stays, e.g. an operator's ``sqlite3``
+shell, only delays the restart); the writer's own timeout is far longer, so a commit
+never fails because of a checkpoint.
 
 Durability is unchanged: a committed transaction is in the log (synced as the store's
 ``sync`` mode says) whether or not it has been copied yet, and SQLite recovers the log
@@ -27,16 +31,21 @@ from __future__ import annotations
 import logging
 import sqlite3
 import threading
+import time
 
 from teacher_service.threads import name_os_thread
 
-__all__ = ["CHECKPOINT_EVERY_S", "RESTART_FRAMES", "WalCheckpointer"]
+__all__ = ["BUSY_TIMEOUT_S", "CHECKPOINT_EVERY_S", "RESTART_FRAMES", "WalCheckpointer"]
 
 log = logging.getLogger("teacher_service")
 
 CHECKPOINT_EVERY_S = 0.5
 RESTART_FRAMES = 16_384
 """Log pages (64 MiB of 4 KiB pages) past which a checkpoint restarts the log."""
+BUSY_TIMEOUT_S = 0.1
+"""How long a checkpoint waits for the writer or for readers before it gives up."""
+RETRY_BLOCKED_S = 10.0
+"""While a reader keeps the log from restarting, how often to try again."""
 
 
 class WalCheckpointer:
@@ -44,19 +53,49 @@ class WalCheckpointer:
 
     def __init__(self, path: str, every_s: float = CHECKPOINT_EVERY_S) -> None:
         self.every_s = every_s
-        # A RESTART waits (this busy timeout at most) for the writer to be between commits.
-        self._conn = sqlite3.connect(path, isolation_level=None, check_same_thread=False)
+        self._conn = sqlite3.connect(
+            path, timeout=BUSY_TIMEOUT_S, isolation_level=None, check_same_thread=False
+        )
         self._stop = threading.Event()
-        self._thread = threading.Thread(target=self._run, name="store-checkpoint", daemon=True)
-        self._thread.start()
+        self._blocked_since: float | None = None
+        self._retry_at = 0.0
+        self._thread = threading.Thread(target=self._run, name="wal-checkpoint", daemon=True)
+        try:
+            self._thread.start()
+        except BaseException:
+            self._conn.close()
+            raise
 
     def checkpoint(self) -> tuple[int, int]:
         """One round: copy what is committed; restart the log if it has grown too long.
         Returns the log's pages and how many of them are now copied."""
         _, frames, copied = self._conn.execute("PRAGMA wal_checkpoint(PASSIVE)").fetchone()
-        if frames >= RESTART_FRAMES:
-            _, frames, copied = self._conn.execute("PRAGMA wal_checkpoint(RESTART)").fetchone()
+        blocked = self._blocked_since is not None
+        if frames >= RESTART_FRAMES and (not blocked or time.monotonic() >= self._retry_at):
+            busy, frames, copied = self._conn.execute("PRAGMA wal_checkpoint(RESTART)").fetchone()
+            self._note_restart(bool(busy), int(frames))
         return int(frames), int(copied)
+
+    def _note_restart(self, busy: bool, frames: int) -> None:
+        """Say once when a reader keeps the log from restarting, and once when it can again."""
+        if busy:
+            # Each try holds the writer back up to BUSY_TIMEOUT_S: while a reader stays,
+            # try again only now and then.
+            self._retry_at = time.monotonic() + RETRY_BLOCKED_S
+        if busy and self._blocked_since is None:
+            self._blocked_since = time.monotonic()
+            log.warning(
+                "the store's write-ahead log (%d pages) cannot restart: a reader holds it "
+                "(another process with the database open?); retrying every %g s",
+                frames,
+                RETRY_BLOCKED_S,
+            )
+        elif not busy and self._blocked_since is not None:
+            log.warning(
+                "the store's write-ahead log restarted after %.0f s",
+                time.monotonic() - self._blocked_since,
+            )
+            self._blocked_since = None
 
     def _run(self) -> None:
         name_os_thread()
@@ -66,6 +105,8 @@ class WalCheckpointer:
             except sqlite3.Error as error:
                 # Nothing is lost (the log keeps every commit); the next round tries again.
                 log.warning("checkpoint of the store's write-ahead log failed: %s", error)
+            except Exception:  # never end silently: the log would then only grow
+                log.exception("checkpoint of the store's write-ahead log failed")
 
     def close(self) -> None:
         """Stop the thread and close its connection (the store's last connection to

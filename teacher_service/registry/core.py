@@ -110,7 +110,7 @@ class Registry:
         self.refit_pool = refit_pool
         self.durability = Durability(store)
         self._blocking = ThreadPoolExecutor(
-            BLOCKING_THREADS, thread_name_prefix="teacher-blocking", initializer=name_os_thread
+            BLOCKING_THREADS, thread_name_prefix="teacher-block", initializer=name_os_thread
         )
         self.episodes = Episodes(self.durability, self.limits, self._blocking)
         self._catalogue = asyncio.Lock()

@@ -82,7 +82,7 @@ class Pools:
             try:
                 member = _member(sid, kind, position, episodes, elder, reward_ranges[cid])
                 self._elders[cid, sid] = Elder.from_dict(elder)
-            except (KeyError, TypeError, ValueError):
+            except (KeyError, TypeError, ValueError, OverflowError):  # e.g. Infinity read as int
                 log.error(
                     "the pool of classroom %r has an unreadable elder %r at position %d; "
                     "it is left out, its row kept as it is",
@@ -115,6 +115,9 @@ class Pools:
         members = self._pools.setdefault(cid, [])
         kind = student.plan.kind if student.plan is not None else ""
         data = elder.to_dict()
+        # As read back from the store, so that a student frozen now and one rebuilt from
+        # the file after a restart hold the very same elders.
+        frozen = Elder.from_dict(data)
         position = self._next.get(cid, 0)
         self._next[cid] = position + 1
         member = _member(
@@ -126,9 +129,7 @@ class Pools:
             student.classroom.reward_range,
         )
         members.append(member)
-        # As read back from the store, so that a student frozen now and one rebuilt from
-        # the file after a restart hold the very same elders.
-        self._elders[cid, member.student_id] = Elder.from_dict(data)
+        self._elders[cid, member.student_id] = frozen
         student.in_pool = True
         op = Store.op_join_pool(
             cid, member.position, member.student_id, kind, member.episodes, data

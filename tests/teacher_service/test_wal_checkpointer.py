@@ -8,6 +8,8 @@ import threading
 import time
 from pathlib import Path
 
+import pytest
+
 from teacher_service.store import Store
 from teacher_service.wal_checkpointer import WalCheckpointer
 
@@ -105,3 +107,58 @@ def test_past_the_bound_the_checkpoint_restarts_the_log_while_the_writer_commits
         assert reopened._read_conn.execute("SELECT COUNT(*) FROM snapshots").fetchone()[0] == 50
     finally:
         reopened.close()
+
+
+def test_a_reader_holding_the_log_delays_its_restart_and_no_commit_fails(
+    tmp_path: Path, monkeypatch, caplog
+) -> None:
+    """A RESTART holds the write lock while it waits for readers to leave the log; it
+    gives up within its short timeout, and a commit waiting meanwhile goes through."""
+    import sqlite3
+
+    import teacher_service.wal_checkpointer as wal
+
+    monkeypatch.setattr(wal, "RESTART_FRAMES", 50)
+    monkeypatch.setattr(wal, "RETRY_BLOCKED_S", 0.0)
+    db = tmp_path / "service.db"
+    store = Store(str(db), checkpoint_every_s=3600)
+    checkpointer = WalCheckpointer(str(db), every_s=3600)
+    reader = sqlite3.connect(db, isolation_level=None)
+    try:
+        write_blobs(store, 1)
+        reader.execute("BEGIN")
+        reader.execute("SELECT COUNT(*) FROM snapshots").fetchone()  # holds this snapshot
+        write_blobs(store, 1)  # pages the reader must not see copied over its own
+        rounds: list[tuple[int, int]] = []
+        restarting = threading.Thread(target=lambda: rounds.append(checkpointer.checkpoint()))
+        restarting.start()
+        write_blobs(store, 3)  # while the RESTART may hold the lock: must not fail
+        restarting.join()
+        frames, copied = rounds[0]
+        assert copied < frames  # the reader kept the newest pages in the log
+        assert "cannot restart" in caplog.text
+        reader.execute("COMMIT")
+        frames, copied = checkpointer.checkpoint()
+        assert frames == copied
+        assert "restarted after" in caplog.text
+    finally:
+        reader.close()
+        checkpointer.close()
+        store.close()
+
+
+def test_a_store_whose_checkpointer_cannot_start_opens_nothing(tmp_path: Path, monkeypatch):
+    import sqlite3
+
+    import teacher_service.store as store_module
+    from teacher_service.errors import StoreError
+
+    def refuse(*args, **kwargs):
+        raise sqlite3.OperationalError("unable to open database file")
+
+    db = str(tmp_path / "service.db")
+    monkeypatch.setattr(store_module, "WalCheckpointer", refuse)
+    with pytest.raises(StoreError, match="cannot open the database"):
+        Store(db)
+    monkeypatch.undo()
+    Store(db).close()  # the file's lock was given back: it opens again in this process
