@@ -83,9 +83,9 @@ ASSESS = 2
 ASSESSMENT_KINDS = ("pretest", "final")
 """An assessment event's kind is stored as its index here plus one (``next_n``)."""
 SYNC_MODES = ("normal", "full")
-WRITER_BUSY_TIMEOUT_S = 30.0
+WRITER_BUSY_TIMEOUT_S = 5.0
 """How long a commit waits for the file's write lock before it fails (and the service
-stops): far longer than the WAL checkpointer ever holds it."""
+stops: another process holds the file): 50 times what the WAL checkpointer ever holds it."""
 
 _SCHEMA = """
 CREATE TABLE IF NOT EXISTS meta (key TEXT PRIMARY KEY, value TEXT NOT NULL);
@@ -231,9 +231,9 @@ class Store:
         opened: list[sqlite3.Connection] = []
         self._checkpointer: WalCheckpointer | None = None
         try:
-            # The writer waits long for the file's lock: the only other writer of this
-            # file is the checkpointer's RESTART, which gives up within its own short
-            # timeout (teacher_service/wal_checkpointer.py); a commit must not fail for it.
+            # The only other holder of this file's write lock is the checkpointer's
+            # RESTART, which gives up within its own far shorter timeout
+            # (teacher_service/wal_checkpointer.py): a commit never fails for it.
             self._conn = sqlite3.connect(
                 path, timeout=WRITER_BUSY_TIMEOUT_S, isolation_level=None, check_same_thread=False
             )
