@@ -15,11 +15,8 @@ def _spec(tmp_path, name: str, variant: str = "ours-fp32") -> parity.RunSpec:
     return parity.RunSpec(stage, variant, 0, str(tmp_path / name), str(tmp_path / f"{name}.st"))
 
 
-def test_ours_resumed_after_an_interruption_equals_an_uninterrupted_run(tmp_path, monkeypatch):
-    whole = parity.run(_spec(tmp_path, "whole"))
-    assert whole["done"] and len(whole["evals"]) == 3  # steps 0, 300, 600
-
-    # Interrupt the second run at its third evaluation (after one checkpoint was written).
+def interrupt_at_third_evaluation(tmp_path, name: str, monkeypatch) -> None:
+    """Run ``name`` and interrupt it at its third evaluation (after one checkpoint)."""
     calls = {"n": 0}
     real_evaluate = parity.evaluate
 
@@ -31,8 +28,15 @@ def test_ours_resumed_after_an_interruption_equals_an_uninterrupted_run(tmp_path
 
     monkeypatch.setattr(parity, "evaluate", evaluate_then_crash)
     with pytest.raises(KeyboardInterrupt):
-        parity.run(_spec(tmp_path, "cut"))
+        parity.run(_spec(tmp_path, name))
     monkeypatch.setattr(parity, "evaluate", real_evaluate)
+
+
+def test_ours_resumed_after_an_interruption_equals_an_uninterrupted_run(tmp_path, monkeypatch):
+    whole = parity.run(_spec(tmp_path, "whole"))
+    assert whole["done"] and len(whole["evals"]) == 3  # steps 0, 300, 600
+
+    interrupt_at_third_evaluation(tmp_path, "cut", monkeypatch)
     cut = json.loads((tmp_path / "cut/runs/walker.ours-fp32.s0.json").read_text())
     assert not cut["done"] and len(cut["evals"]) == 2
 
@@ -109,19 +113,7 @@ def test_stumps_envs_carry_their_body_and_the_flat_task_for_both_libraries():
 def test_a_resume_without_its_results_file_does_not_score_the_resumed_policy_as_step_0(
     tmp_path, monkeypatch
 ):
-    calls = {"n": 0}
-    real_evaluate = parity.evaluate
-
-    def evaluate_then_crash(*args, **kwargs):
-        calls["n"] += 1
-        if calls["n"] == 3:
-            raise KeyboardInterrupt
-        return real_evaluate(*args, **kwargs)
-
-    monkeypatch.setattr(parity, "evaluate", evaluate_then_crash)
-    with pytest.raises(KeyboardInterrupt):
-        parity.run(_spec(tmp_path, "cut"))
-    monkeypatch.setattr(parity, "evaluate", real_evaluate)
+    interrupt_at_third_evaluation(tmp_path, "cut", monkeypatch)
     (tmp_path / "cut/runs/walker.ours-fp32.s0.json").unlink()  # lost; the checkpoint is kept
 
     resumed = parity.run(_spec(tmp_path, "cut"))
