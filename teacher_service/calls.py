@@ -197,8 +197,13 @@ def assessment_plan(classroom_id: str, student_id: str) -> Unary[AssessmentPlan]
 
 
 def report_assessment(
-    classroom_id: str, student_id: str, assessment: Assessment
+    classroom_id: str,
+    student_id: str,
+    kind: str,
+    episode: int,
+    returns: Sequence[float] | np.ndarray,
 ) -> Unary[AssessmentAck]:
+    assessment = Assessment(kind, int(episode), np.asarray(returns, dtype=np.float64))
     request = pb.ReportAssessmentRequest(
         classroom_id=classroom_id,
         student_id=student_id,

@@ -42,7 +42,6 @@ from teacher_service.client_aio import AsyncEpisodeStream, AsyncTeacherClient
 from teacher_service.errors import error_for
 from teacher_service.models import (
     DEFAULT_REWARD_RANGE,
-    Assessment,
     AssessmentAck,
     AssessmentPlan,
     ClassroomInfo,
@@ -236,8 +235,7 @@ class TeacherClient:
     ) -> AssessmentAck:
         """Record an assessment (``kind``: ``"pretest"`` or ``"final"``): the returns on
         the pre-test tasks at ``episode``; safe to retry (a repeat is a duplicate)."""
-        assessment = Assessment(kind, int(episode), np.asarray(returns, dtype=np.float64))
-        return self._run(calls.report_assessment(classroom_id, student_id, assessment))
+        return self._run(calls.report_assessment(classroom_id, student_id, kind, episode, returns))
 
     def add_to_pool(self, classroom_id: str, student_id: str) -> PoolMember:
         """Make the student an elder of its classroom's pool."""

@@ -32,7 +32,6 @@ from teacher_service.channel import ChannelConfig
 from teacher_service.errors import error_for
 from teacher_service.models import (
     DEFAULT_REWARD_RANGE,
-    Assessment,
     AssessmentAck,
     AssessmentPlan,
     ClassroomInfo,
@@ -182,8 +181,9 @@ class AsyncTeacherClient:
     ) -> AssessmentAck:
         """Record an assessment (``kind``: ``"pretest"`` or ``"final"``): the returns on
         the pre-test tasks at ``episode``; safe to retry (a repeat is a duplicate)."""
-        assessment = Assessment(kind, int(episode), np.asarray(returns, dtype=np.float64))
-        return await self._run(calls.report_assessment(classroom_id, student_id, assessment))
+        return await self._run(
+            calls.report_assessment(classroom_id, student_id, kind, episode, returns)
+        )
 
     async def add_to_pool(self, classroom_id: str, student_id: str) -> PoolMember:
         """Make the student an elder of its classroom's pool."""

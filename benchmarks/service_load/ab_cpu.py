@@ -44,8 +44,7 @@ SHAPE = (64, 2, 50, 300, 250)
 
 def own_cpu_s(pid: int) -> float:
     """CPU seconds of process ``pid`` alone (its threads, not its children)."""
-    fields = Path(f"/proc/{pid}/stat").read_text().rsplit(")", 1)[1].split()
-    return (int(fields[11]) + int(fields[12])) / os.sysconf("SC_CLK_TCK")
+    return bench.stat_cpu_s(Path(f"/proc/{pid}/stat"))
 
 
 def thread_cpu_s(pid: int) -> dict[str, float]:
@@ -56,10 +55,9 @@ def thread_cpu_s(pid: int) -> dict[str, float]:
     for task in Path(f"/proc/{pid}/task").iterdir():
         try:
             name = (task / "comm").read_text().strip().rstrip("0123456789_")
-            fields = (task / "stat").read_text().rsplit(")", 1)[1].split()
+            cpu = bench.stat_cpu_s(task / "stat")
         except FileNotFoundError:  # the thread ended meanwhile
             continue
-        cpu = (int(fields[11]) + int(fields[12])) / os.sysconf("SC_CLK_TCK")
         groups[name] = groups.get(name, 0.0) + cpu
     return groups
 
