@@ -40,11 +40,14 @@ def test_a_thread_takes_its_python_name_truncated_to_the_kernels_15_bytes() -> N
     assert seen == ["a-rather-long-t\n"]
 
 
-def test_a_running_service_shows_its_event_loop_and_store_writer(tmp_path: Path) -> None:
+def test_a_running_service_shows_its_event_loop_store_threads_and_pool(tmp_path: Path) -> None:
     before = os_threads()
     with running_service(str(tmp_path / "service.db")) as (_, client):
         client.create_classroom("room", [0.0], [1.0])
-        client.add_student("room", "s", "alp-gmm", seed=0)
-        client.sample_task("room", "s")
+        client.add_student("room", "s", "alp-gmm", seed=0, hyperparameters={"fit_rate": 10})
+        task = client.sample_task("room", "s")
+        for _ in range(12):  # past the first refit, which runs on the blocking pool
+            task = client.report_episode("room", "s", task.task_id, 0.5, next_task=True).next
         started = {name for tid, name in os_threads().items() if tid not in before}
-    assert {"teacher-loop", "store-writer"} <= started
+    assert {"teacher-loop", "store-writer", "wal-checkpoint"} <= started
+    assert any(name.startswith("teacher-block_") for name in started)

@@ -47,14 +47,16 @@ def test_commits_leave_the_log_to_the_checkpointer(tmp_path: Path) -> None:
 
 
 def test_its_thread_copies_the_log_while_the_store_is_open(tmp_path: Path) -> None:
+    """2 MiB (about 520 pages) stays below SQLite's own checkpoint point (1,000 pages):
+    only the checkpointer's thread copies it into the database file."""
     db = tmp_path / "service.db"
     store = Store(str(db), checkpoint_every_s=0.05)
     try:
-        write_blobs(store, 4)
+        write_blobs(store, 2)
         deadline = time.monotonic() + 60
-        while db.stat().st_size < 4 * MIB and time.monotonic() < deadline:
+        while db.stat().st_size < 2 * MIB and time.monotonic() < deadline:
             time.sleep(0.05)
-        assert db.stat().st_size >= 4 * MIB
+        assert db.stat().st_size >= 2 * MIB
     finally:
         store.close()
 
