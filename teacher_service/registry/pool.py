@@ -44,17 +44,18 @@ def classroom_of(prior: StoredPrior | None) -> list[Elder] | None:
 
 
 def _member(
-    student_id: str, kind: str, position: int, episodes: int, elder: dict[str, Any], scale: Any
+    student_id: str, kind: str, position: int, episodes: int, elder: Elder, scale: Any
 ) -> PoolMember:
+    """The pool's record of ``elder``: its stored form and its profiles' scores."""
     reward_range = RewardRange.from_pair(scale)
     return PoolMember(
         student_id,
         kind,
         position,
         episodes,
-        elder,
-        sum(reward_range.normalise(float(r)) for r in elder["pretest"]),
-        sum(reward_range.normalise(float(r)) for r in elder["final"]),
+        elder.to_dict(),
+        sum(reward_range.normalise(float(r)) for r in elder.pretest),
+        sum(reward_range.normalise(float(r)) for r in elder.final),
     )
 
 
@@ -80,8 +81,9 @@ class Pools:
                 continue  # its classroom row is gone (cannot happen through the service)
             self._next[cid] = max(self._next.get(cid, 0), position + 1)
             try:
-                member = _member(sid, kind, position, episodes, elder, reward_ranges[cid])
-                self._elders[cid, sid] = Elder.from_dict(elder)
+                parsed = Elder.from_dict(elder)
+                member = _member(sid, kind, position, episodes, parsed, reward_ranges[cid])
+                self._elders[cid, sid] = parsed
             except (KeyError, TypeError, ValueError, OverflowError):  # e.g. Infinity read as int
                 log.error(
                     "the pool of classroom %r has an unreadable elder %r at position %d; "
@@ -114,10 +116,9 @@ class Pools:
         cid = student.classroom.classroom_id
         members = self._pools.setdefault(cid, [])
         kind = student.plan.kind if student.plan is not None else ""
-        data = elder.to_dict()
         # As read back from the store, so that a student frozen now and one rebuilt from
         # the file after a restart hold the very same elders.
-        frozen = Elder.from_dict(data)
+        frozen = Elder.from_dict(elder.to_dict())
         position = self._next.get(cid, 0)
         self._next[cid] = position + 1
         member = _member(
@@ -125,14 +126,14 @@ class Pools:
             kind,
             position,
             student.teacher.episodes,
-            data,
+            frozen,
             student.classroom.reward_range,
         )
         members.append(member)
         self._elders[cid, member.student_id] = frozen
         student.in_pool = True
         op = Store.op_join_pool(
-            cid, member.position, member.student_id, kind, member.episodes, data
+            cid, member.position, member.student_id, kind, member.episodes, member.elder
         )
         return member, op
 
