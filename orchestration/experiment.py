@@ -33,6 +33,7 @@ import json
 import math
 import threading
 import time
+from collections.abc import Iterable
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
@@ -50,6 +51,7 @@ from orchestration.spec import spec_to_dict as _spec_dict
 from orchestration.table import build_table, format_report_table
 from student_worker.kinds import student_kind
 from student_worker.learners import LearnerSpec
+from student_worker.run_folder import RunFolder
 from student_worker.storage import Storage
 from student_worker.worker import StageResult, StudentWorker, WorkerConfig
 
@@ -382,6 +384,24 @@ def run_experiment(spec: ExperimentSpec, options: RunOptions) -> ExperimentOutco
             ray.shutdown()
 
 
+def _other_cpu_notices(folders: Iterable[RunFolder]) -> list[str]:
+    """One line per kind of CPU, other than this machine's, that started runs here."""
+    from student_worker.hardware import describe, other_cpu_notice
+
+    elsewhere: dict[str, int] = {}
+    for folder in folders:
+        try:
+            recorded = json.loads(folder.worker_record.read_text()).get("hardware")
+        except (OSError, ValueError, AttributeError):
+            continue
+        if other_cpu_notice(recorded, describe()):
+            elsewhere[recorded] = elsewhere.get(recorded, 0) + 1
+    return [
+        f"{count} run(s): {other_cpu_notice(recorded, describe())}"
+        for recorded, count in sorted(elsewhere.items())
+    ]
+
+
 def _drive(
     spec: ExperimentSpec,
     graph: RunGraph,
@@ -397,6 +417,9 @@ def _drive(
     scheduler = Scheduler(graph, done=done)
     if done:
         progress.event(f"resuming: {len(done)} of {len(graph.stages)} stages already finished")
+    if options.ray_address is None:  # on a cluster each worker says so for its own node
+        for notice in _other_cpu_notices(run_dir.values()):
+            progress.event(notice)
     remote_worker = ray.remote(StudentWorker)
     idle: list[Any] = []  # actors between runs; one per slot at most
     running: dict[Any, tuple[str, Any, float]] = {}  # ref -> (stage key, actor, started)

@@ -17,7 +17,14 @@ import functools
 import platform
 from pathlib import Path
 
-__all__ = ["BF16_CPU_FLAGS", "bf16_is_native", "cpu_flags", "cpu_model", "describe"]
+__all__ = [
+    "BF16_CPU_FLAGS",
+    "bf16_is_native",
+    "cpu_flags",
+    "cpu_model",
+    "describe",
+    "other_cpu_notice",
+]
 
 BF16_CPU_FLAGS = ("amx_bf16", "avx512_bf16")
 """``/proc/cpuinfo`` flags of CPU units that multiply bf16 matrices natively."""
@@ -73,3 +80,21 @@ def describe(device: str = "cpu") -> str:
     shown = [f for f in ("avx2", "avx512f", *BF16_CPU_FLAGS, "amx_tile") if f in cpu_flags()]
     native = "native bf16" if bf16_is_native("cpu") else "no native bf16"
     return f"{cpu_model()} ({', '.join(shown) or 'no AVX flags'}; {native})"
+
+
+def other_cpu_notice(recorded: object, current: str) -> str:
+    """What a resume on another kind of CPU means, or ``""`` on the same kind.
+
+    ``recorded`` is the :func:`describe` line a run folder kept from its last attempt
+    (``worker.json``). Resumed on the same kind of machine a run continues bit for bit;
+    on another its floating-point sums differ in the last bits (BLAS and SIMD kernels, and
+    bf16 where one CPU has native units and the other not), so it continues correctly but
+    not bit for bit (docs/durability.md, "Across CPUs").
+    """
+    if not isinstance(recorded, str) or not recorded or recorded == current:
+        return ""
+    return (
+        f"resuming a run last run on another kind of CPU ({recorded}; now {current}): it "
+        "continues correctly (nothing lost, nothing counted twice) but not bit for bit, "
+        "so its results can differ from an uninterrupted run's"
+    )

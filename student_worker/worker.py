@@ -59,7 +59,7 @@ from typing import Any
 
 import numpy as np
 
-from student_worker.hardware import describe
+from student_worker.hardware import describe, other_cpu_notice
 from student_worker.kinds import make_learner
 from student_worker.learners import Learner, LearnerSpec, commit_dir, fresh_dir, readable_dir
 from student_worker.run_folder import RunFolder, write_json
@@ -157,13 +157,17 @@ class StudentWorker:
 
     def _record_start(self) -> int:
         path = self.folder.worker_record
-        attempt = 1
+        attempt, before = 1, {}
         if path.exists():
             try:
-                attempt = int(json.loads(path.read_text()).get("attempt", 0)) + 1
-            except (ValueError, OSError):
-                attempt = 1
+                before = json.loads(path.read_text())
+                attempt = int(before.get("attempt", 0)) + 1
+            except (ValueError, OSError, AttributeError):
+                attempt, before = 1, {}
         assert self.config is not None
+        moved_from = other_cpu_notice(before.get("hardware"), describe())
+        if moved_from:
+            print(f"{self.config.student_id}: {moved_from}", file=sys.stderr)
         write_json(
             path,
             {
@@ -173,6 +177,7 @@ class StudentWorker:
                 # Which CPU (and bf16 units) this attempt ran on: SAC's "auto" precision
                 # and the floating-point details follow from it.
                 "hardware": describe(),
+                **({"previous_hardware": before["hardware"]} if moved_from else {}),
                 "attempt": attempt,
                 "started": time.time(),
                 **self.config.extra,

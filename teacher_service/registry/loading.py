@@ -22,8 +22,6 @@ import logging
 from collections.abc import Callable
 from concurrent.futures import ThreadPoolExecutor
 
-import numpy as np
-
 from teacher_service.errors import DataLossError, StoreError, UnavailableError
 from teacher_service.models import (
     Assessment,
@@ -105,8 +103,9 @@ def restore(
         if event.kind == ISSUE:
             if event.task_n != student.next_n:
                 raise _diverged(row, event.seq)
-            task = student.replay_issue(event.task_n, event.next_n)
-            if not np.array_equal(task, event.task):
+            task = student.replay_issue(event.task_n, event.task, event.next_n)
+            # Bit for bit on the CPU that wrote the log; up to the last bits on another.
+            if not student.teacher.space.same_task_up_to_rounding(task, event.task):
                 raise _diverged(row, event.seq)
         elif event.kind == REPORT:
             if event.reward is None or event.task_n not in student.outstanding:

@@ -136,17 +136,25 @@ class Student:
             self.requests.remember(request_id, issued)
         return issued, Store.op_issue(self.key, self.seq, n, task, request_id, expired_through)
 
-    def replay_issue(self, n: int, expired_through: int | None = None) -> np.ndarray:
+    def replay_issue(
+        self, n: int, logged: np.ndarray, expired_through: int | None = None
+    ) -> np.ndarray:
         """Re-issue logged task ``n`` on restart, expiring the outstanding tasks up to
-        ``expired_through`` as the logged issue did; the caller checks the task is the
-        logged one."""
+        ``expired_through`` as the logged issue did; returns the task the teacher drew,
+        which the caller checks against the ``logged`` one.
+
+        The task kept outstanding is the logged one, the one the client holds: on
+        another kind of CPU the teacher's draw can differ from it in the last bits
+        (:meth:`TaskSpace.same_task_up_to_rounding`), and the report that comes back
+        must find the task that was acknowledged.
+        """
         task = self.teacher.sample_task()
         self.next_n = n + 1
         self._logged()
         if expired_through is not None:
             while self.outstanding and next(iter(self.outstanding)) <= expired_through:
                 self._expire(next(iter(self.outstanding)))
-        self.outstanding[n] = task
+        self.outstanding[n] = logged
         return task
 
     def apply_report(self, n: int, reward: float, next_n: int | None) -> tuple[bool, Op]:

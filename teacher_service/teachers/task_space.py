@@ -24,6 +24,8 @@ the default reward range of every teacher and classroom, and the walker students
 
 # Tasks a hair outside the box (float round-off from a client) are accepted and clipped.
 _BOX_TOLERANCE = 1e-9
+# One task computed on two CPUs (see TaskSpace.same_task_up_to_rounding).
+_SAME_TASK_TOLERANCE = 1e-9
 
 
 @dataclass(frozen=True, eq=False)
@@ -85,6 +87,19 @@ class TaskSpace:
             and other_high.shape == self.high.shape
             and bool(np.allclose(other_low, self.low) and np.allclose(other_high, self.high))
         )
+
+    def same_task_up_to_rounding(self, a: np.ndarray, b: np.ndarray) -> bool:
+        """Whether tasks ``a`` and ``b`` are one task computed on two kinds of CPU.
+
+        A teacher draws the same random numbers everywhere (numpy's generators are
+        integer arithmetic), but turns them into a task through BLAS and numpy's SIMD
+        kernels, whose last bits depend on the CPU (docs/durability.md, "Across CPUs").
+        Those differ by about 1e-13 of the box; a different draw differs by a sizeable
+        part of it. The tolerance, 1e-9 of each dimension's width, tells them apart.
+        """
+        if a.shape != b.shape:
+            return False
+        return bool(np.all(np.abs(a - b) <= _SAME_TASK_TOLERANCE * self.width))
 
     def uniform(self, rng: np.random.Generator) -> np.ndarray:
         # Bit-identical to rng.uniform(low, high) (both compute low + width * U[0, 1)

@@ -18,6 +18,7 @@ from orchestration.report import write_report  # noqa: E402
 from orchestration.spec import spec_from_dict  # noqa: E402
 from student_worker.run_folder import RunFolder  # noqa: E402
 from teacher_service.store import Store  # noqa: E402
+from tests.ray_start import start_ray  # noqa: E402
 
 SPEC = spec_from_dict(
     {
@@ -47,7 +48,9 @@ SPEC = spec_from_dict(
 @pytest.fixture(scope="module", autouse=True)
 def local_ray():
     # address="local": a cluster of its own, even if another Ray runs on this machine.
-    ray.init(address="local", num_cpus=2, include_dashboard=False, log_to_driver=False)
+    start_ray(
+        lambda: ray.init(address="local", num_cpus=2, include_dashboard=False, log_to_driver=False)
+    )
     yield
     ray.shutdown()
 

@@ -18,14 +18,19 @@ from orchestration.experiment import RunOptions, run_experiment  # noqa: E402
 from orchestration.graph import build_run_graph  # noqa: E402
 from orchestration.progress import Progress  # noqa: E402
 from orchestration.spec import spec_from_dict  # noqa: E402
+from tests.ray_start import start_ray  # noqa: E402
 
 
 @pytest.fixture(scope="module")
 def two_nodes():
-    cluster = Cluster(initialize_head=True, head_node_args={"num_cpus": 1})
-    cluster.add_node(num_cpus=1)
-    cluster.wait_for_nodes()
-    ray.init(address=cluster.address, include_dashboard=False, log_to_driver=False)
+    def start() -> Cluster:
+        cluster = Cluster(initialize_head=True, head_node_args={"num_cpus": 1})
+        cluster.add_node(num_cpus=1)
+        cluster.wait_for_nodes()
+        ray.init(address=cluster.address, include_dashboard=False, log_to_driver=False)
+        return cluster
+
+    cluster = start_ray(start)
     yield cluster
     ray.shutdown()
     cluster.shutdown()

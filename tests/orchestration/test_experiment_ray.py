@@ -31,6 +31,7 @@ from orchestration.graph import build_run_graph  # noqa: E402
 from orchestration.progress import Progress  # noqa: E402
 from orchestration.spec import spec_from_dict  # noqa: E402
 from student_worker.run_folder import RunFolder  # noqa: E402
+from tests.ray_start import start_ray  # noqa: E402
 
 TOY = {"max_competence": 10, "mastery_threshold": 7, "grid_transform": "flip"}
 # The kill tests: one first run, a second run behind it, a baseline; long enough to
@@ -52,7 +53,9 @@ KILL_SPEC = spec_from_dict(
 
 @pytest.fixture(scope="module", autouse=True)
 def local_ray():
-    ray.init(address="local", num_cpus=2, include_dashboard=False, log_to_driver=False)
+    start_ray(
+        lambda: ray.init(address="local", num_cpus=2, include_dashboard=False, log_to_driver=False)
+    )
     yield
     ray.shutdown()
 
@@ -206,11 +209,11 @@ def reference_out(outcome: ExperimentOutcome) -> str:
 # This test once lost a journal row in the middle: _wait_for_rows polled read_journal,
 # which then cut a row the worker was still writing. Readers no longer write (see
 # test_worker.py::test_reading_a_live_journal_never_changes_it).
-# Slow tier (about a minute). In two full-suite runs at load 8-12 the driver once exited 0
-# after its SIGINT: Python's default handler raises KeyboardInterrupt, which can be lost
-# inside Ray's C++ waits. The driver now turns the signal into a stop flag that its run
-# loop checks after every poll (orchestration.cli_run._stop_on_first_interrupt).
-@pytest.mark.slow
+# Back in the fast tier (about 30 s on 2 loaded cores). It was slow-tier while, in two
+# full-suite runs at load 8-12, the driver once exited 0 after its SIGINT: Python's default
+# handler raises KeyboardInterrupt, which can be lost inside Ray's C++ waits. The driver
+# now turns the signal into a stop flag that its run loop checks after every poll
+# (orchestration.cli_run._stop_on_first_interrupt), so the signal cannot be lost.
 def test_an_interrupted_classroom_run_resumes_where_it_stopped(tmp_path, reference):
     from orchestration.spec import spec_to_toml
 

@@ -7,6 +7,7 @@ import warnings
 import pytest
 
 from student_worker import hardware
+from student_worker.hardware import describe, other_cpu_notice
 from tests.student_worker.sac_helpers import tiny_agent
 
 
@@ -55,3 +56,12 @@ def test_auto_precision_is_bf16_only_where_native_and_resumes_as_chosen(
     other = {"avx2"} if chosen == "bf16" else {"amx_bf16"}
     monkeypatch.setattr(hardware, "cpu_flags", lambda: frozenset(other))
     assert load_agent(tmp_path / "ckpt").config.precision == chosen
+
+
+def test_a_resume_on_another_kind_of_cpu_says_what_it_means():
+    here = describe()
+    assert other_cpu_notice(here, here) == ""
+    # A folder from before the hardware was recorded, or a damaged record: nothing to say.
+    assert other_cpu_notice(None, here) == other_cpu_notice(3, here) == ""
+    notice = other_cpu_notice("Intel Xeon (avx2, avx512f; no native bf16)", here)
+    assert "Intel Xeon" in notice and here in notice and "not bit for bit" in notice

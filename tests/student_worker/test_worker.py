@@ -14,6 +14,7 @@ from pathlib import Path
 import numpy as np
 import pytest
 
+from student_worker.hardware import describe
 from student_worker.learners import LearnerSpec, ToyLearner
 from student_worker.run_folder import RunFolder
 from student_worker.run_state import RunState
@@ -274,9 +275,11 @@ def test_the_run_state_reads_and_writes_the_old_state_file():
     assert state.to_json() == text  # the same file, byte for byte
 
 
-def test_a_run_folder_of_the_old_worker_resumes_exactly(service, port, tmp_path):
+def test_a_run_folder_of_the_old_worker_resumes_exactly(service, port, tmp_path, capsys):
     """Users resume runs across upgrades: the old folder (the fixture) continues exactly
-    as an uninterrupted run does, and TensorBoard shows each evaluation once."""
+    as an uninterrupted run does, and TensorBoard shows each evaluation once. (A toy run
+    is integer arithmetic and uniform draws: exact on any CPU.) The folder says it last
+    ran on another kind of CPU: the resume says what that means and records both."""
     _, client = service
     client.add_student("toy", "old", "random", seed=3)  # first: its task ids are "t1.*"
     client.add_student("toy", "straight", "random", seed=3)
@@ -291,9 +294,16 @@ def test_a_run_folder_of_the_old_worker_resumes_exactly(service, port, tmp_path)
     assert old.read_journal() == RunFolder(OLD_RUN).read_journal()
     shutil.rmtree(old.path)
     shutil.copytree(OLD_RUN, old.path)
+    record = json.loads(old.worker_record.read_text())
+    elsewhere = "Another CPU (avx2; no native bf16)"
+    old.worker_record.write_text(json.dumps({**record, "hardware": elsewhere}))
+    capsys.readouterr()
 
     result = StudentWorker(1, False).run(_config(tmp_path, port, "old", 600), 600)
     assert (result.episodes, result.replayed) == (600, 0)
+    assert f"last run on another kind of CPU ({elsewhere}" in capsys.readouterr().err
+    record = json.loads(old.worker_record.read_text())
+    assert (record["previous_hardware"], record["hardware"]) == (elsewhere, describe())
     assert client.get_student("toy", "old").episodes == 600
     np.testing.assert_array_equal(_competence(old.path), _competence(tmp_path / "straight"))
     straight = RunFolder(tmp_path / "straight")

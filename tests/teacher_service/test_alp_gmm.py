@@ -9,6 +9,7 @@ import pytest
 from student_worker.toy import ToyStudent
 from teacher_service.teachers import ALPGMMTeacher, decode_state, encode_state, make_teacher
 from teacher_service.teachers.gaussians import ALPMixture
+from tests.cross_cpu import other_cpus, run_python
 from tests.teacher_service.conftest import HIGH, LOW, TOY_REWARDS, drive
 
 
@@ -108,25 +109,20 @@ def test_fit_seed_is_part_of_the_state_and_checked():
         assert other.fit_seed == 99 and encode_state(other.state_dict()) == before
 
 
-@pytest.mark.parametrize("backend", ["numpy", "sklearn"])
-def test_a_state_from_the_earlier_release_continues_exactly(backend):
-    """tests/teacher_service/data/legacy_alp_gmm_<backend>.npz was written by the release
-    before per-teacher fit seeds (commit cf7e069): an ALP-GMM (seed 5, toy student seed 2)
-    saved after 510 episodes, and the 520 tasks it proposed next (two refits) with their
-    returns. Its state has no fit_seed: restored today, the teacher draws a seed per
-    refit from its RNG and runs the numpy backend's earlier arithmetic, so it proposes
-    the very same tasks and ends on the very same mixture.
+LEGACY_DATA = Path(__file__).parent / "data"
 
-    Bit for bit with the numpy backend, whose arithmetic is its own. scikit-learn's fits
-    go through BLAS, whose kernels differ from one CPU to another (the file was written
-    on an AVX2 machine; an AVX-512 one differs in the last bits), so its tasks are
-    compared to 1e-9: the same tasks, up to the last digits of the fitted mixtures."""
-    same = (
-        np.array_equal
-        if backend == "numpy"
-        else lambda a, b: np.allclose(a, b, rtol=1e-9, atol=1e-12)
-    )
-    data = np.load(Path(__file__).parent / "data" / f"legacy_alp_gmm_{backend}.npz")
+
+def continue_legacy_state(backend: str) -> dict[str, np.ndarray]:
+    """Restore the earlier release's saved ALP-GMM (``legacy_alp_gmm_<backend>.npz``) and
+    feed it the file's returns; what it proposes, how often it refitted, where it ends.
+
+    The file was written by the release before per-teacher fit seeds (commit cf7e069): an
+    ALP-GMM (seed 5, toy student seed 2) saved after 510 episodes, and the 520 tasks it
+    proposed next (two refits) with their returns. Its state has no fit_seed: restored
+    today, the teacher draws a seed per refit from its RNG and runs the numpy backend's
+    earlier arithmetic.
+    """
+    data = np.load(LEGACY_DATA / f"legacy_alp_gmm_{backend}.npz")
     state = decode_state(data["state"].tobytes())
     assert "fit_seed" not in state["teacher"]
     teacher = new_teacher(seed=5, gmm_backend=backend)
@@ -134,15 +130,64 @@ def test_a_state_from_the_earlier_release_continues_exactly(backend):
     teacher.use_fitter(recorder)
     teacher.load_state_dict(state)
     assert teacher.fit_seed is None
-    for task, reward in zip(data["tasks"], data["rewards"], strict=True):
-        proposed = teacher.sample_task()
-        assert same(proposed, task), (proposed, task)
-        teacher.update(proposed, float(reward))
-    assert teacher.fit_count == 4 and len(recorder.jobs) == 2
+    proposed = []
+    for reward in data["rewards"]:
+        proposed.append(teacher.sample_task())
+        teacher.update(proposed[-1], float(reward))
     assert all(job.legacy for job in recorder.jobs)
-    assert same(teacher.mixture.means, data["final_means"])
     # It stays a legacy teacher across its own state round-trips.
     assert "fit_seed" not in teacher.state_dict()["teacher"]
+    return {
+        "tasks": np.array(proposed),
+        "final_means": teacher.mixture.means,
+        "fits": np.array([teacher.fit_count, len(recorder.jobs)]),
+    }
+
+
+def assert_continues_the_legacy_run(got: dict[str, np.ndarray], backend: str) -> None:
+    """The promise across CPUs (docs/durability.md, "Across CPUs"): the same number of
+    proposals and refits, and the same tasks and mixture up to the last bits that BLAS
+    and numpy's SIMD kernels leave to the CPU (this fixture's run never lets them grow)."""
+    data = np.load(LEGACY_DATA / f"legacy_alp_gmm_{backend}.npz")
+    assert got["tasks"].shape == data["tasks"].shape
+    assert got["fits"].tolist() == [4, 2]
+    space = new_teacher().space
+    for step, (proposed, task) in enumerate(zip(got["tasks"], data["tasks"], strict=True)):
+        assert space.same_task_up_to_rounding(proposed, task), (step, proposed, task)
+    np.testing.assert_allclose(got["final_means"], data["final_means"], rtol=1e-9, atol=1e-12)
+
+
+@pytest.mark.parametrize("backend", ["numpy", "sklearn"])
+def test_a_state_from_the_earlier_release_continues(backend):
+    """The fixture was written on an AVX2 machine; on this one it continues the same run
+    (bit for bit only where this machine computes as that one did)."""
+    assert_continues_the_legacy_run(continue_legacy_state(backend), backend)
+
+
+@pytest.mark.parametrize("cpu", sorted(other_cpus()) or ["none"])
+def test_the_earlier_release_continues_on_other_cpus(cpu, tmp_path):
+    """Under another CPU's BLAS kernels and numpy loops (tests/cross_cpu.py) both
+    backends keep the promise, and the tasks do differ from the fixture in their last
+    bits under at least one backend: the promise is up to rounding, not bit for bit."""
+    if cpu == "none":
+        pytest.skip("no other CPU's arithmetic to try on this machine (x86-64 Linux only)")
+    out = tmp_path / "continued.npz"
+    run_python(
+        "import numpy as np\n"
+        "from tests.teacher_service.test_alp_gmm import continue_legacy_state\n"
+        "got = {b: continue_legacy_state(b) for b in ('numpy', 'sklearn')}\n"
+        f"np.savez({str(out)!r}, **{{f'{{b}}_{{k}}': v for b, d in got.items() "
+        "for k, v in d.items()})\n",
+        other_cpus()[cpu],
+    )
+    saved = np.load(out)
+    bit_equal = []
+    for backend in ("numpy", "sklearn"):
+        got = {k: saved[f"{backend}_{k}"] for k in ("tasks", "final_means", "fits")}
+        assert_continues_the_legacy_run(got, backend)
+        expected = np.load(LEGACY_DATA / f"legacy_alp_gmm_{backend}.npz")["tasks"]
+        bit_equal.append(np.array_equal(got["tasks"], expected))
+    assert not all(bit_equal), f"{cpu} computed exactly as the fixture's CPU: no evidence"
 
 
 def test_samples_follow_alp_and_stay_in_box():
