@@ -7,7 +7,8 @@ classroom status walker --plot c.png  # the Gaussians over the task space, per s
 
 With a CLASSROOM, classroom teaching is shown too: the classroom's pool of elders (kind,
 pre-test and final scores, prior size) and, for each classroom-again student, the elder it
-chose at its pre-test with the neighbours' distances and scores.
+chose at its pre-test with the neighbours' distances and scores, and a warning when fewer
+than k of its elders are of its own kind (then elders of other kinds can be chosen).
 """
 
 from __future__ import annotations
@@ -78,9 +79,16 @@ def _run(args: argparse.Namespace) -> int:
                 else [s.student_id for s in classroom.students if not s.unavailable]
             )
             views = {sid: client.curriculum(args.classroom, sid, recent=args.recent) for sid in ids}
-            report["pool"] = [_member(m) for m in client.pool(args.classroom)]
+            pool = client.pool(args.classroom)
+            report["pool"] = [_member(m) for m in pool]
+            elder_kinds = {m.student_id: m.kind for m in pool}
+            kinds = {
+                s.student_id: s.assessments.kind
+                for s in classroom.students
+                if s.assessments is not None
+            }
             report["choices"] = {
-                sid: _choice(v.classroom_choice)
+                sid: _choice(v.classroom_choice, kinds.get(sid, ""), elder_kinds)
                 for sid, v in views.items()
                 if v.classroom_choice is not None
             }
@@ -131,8 +139,10 @@ def _member(member: Any) -> dict[str, Any]:
     }
 
 
-def _choice(choice: Any) -> dict[str, Any]:
+def _choice(choice: Any, kind: str, elder_kinds: dict[str, str]) -> dict[str, Any]:
     return {
+        "kind": kind,
+        "kind_warning": _kind_warning(choice, kind, elder_kinds),
         "elders": list(choice.elders),
         "excluded": dict(choice.excluded),
         "k": choice.k,
@@ -144,6 +154,30 @@ def _choice(choice: Any) -> dict[str, Any]:
             {"elder": n.elder, "distance": n.distance, "score": n.score} for n in choice.neighbours
         ],
     }
+
+
+def _kind_warning(choice: Any, kind: str, elder_kinds: dict[str, str]) -> str:
+    """Why a student of ``kind`` can be taught by an elder of another kind ("" if it
+    cannot, or if the student has no kind label to compare with).
+
+    The k nearest elders are taken among every kind of the student's classroom, and the
+    best final score among them wins: with fewer than k admitted elders of its own kind
+    (k is 5 by default), the neighbours must include other kinds, and one of them can win.
+    That is easy to miss with a small pool (docs/classroom-teaching.md, "Defaults").
+    """
+    if not kind:
+        return ""
+    admitted = [e for e in choice.elders if e not in choice.excluded]
+    own = sum(1 for e in admitted if elder_kinds.get(e) == kind)
+    if own >= choice.k or own == len(admitted):
+        return ""
+    which = "admitted elders" if choice.excluded else "elders"
+    own_part = (
+        f"none of its {len(admitted)} {which} is"
+        if own == 0
+        else (f"only {own} of its {len(admitted)} {which} {'is' if own == 1 else 'are'}")
+    )
+    return f"k = {choice.k} but {own_part} of kind {kind}: elders of other kinds can be chosen"
 
 
 def _print_classroom_teaching(report: dict[str, Any]) -> None:
@@ -167,13 +201,19 @@ def _print_classroom_teaching(report: dict[str, Any]) -> None:
         if not c["elder"]:
             when = "due now" if c["pretest_due"] else f"after {c['pretrain_episodes']} episodes"
             print(f"  {sid}: no elder chosen yet ({among}); pre-test {when}")
-            continue
-        nearest = "; ".join(
-            f"{n['elder']} d={n['distance']:.3f} score={n['score']:.2f}" for n in c["neighbours"]
-        )
-        print(f"  {sid}: chose {c['elder']} at episode {c['pretest_episode']} ({among}): {nearest}")
-        for name, reason in c["excluded"].items():
-            print(f"    set aside {name}: {reason}")
+        else:
+            nearest = "; ".join(
+                f"{n['elder']} d={n['distance']:.3f} score={n['score']:.2f}"
+                for n in c["neighbours"]
+            )
+            print(
+                f"  {sid}: chose {c['elder']} at episode {c['pretest_episode']} ({among}): "
+                f"{nearest}"
+            )
+            for name, reason in c["excluded"].items():
+                print(f"    set aside {name}: {reason}")
+        if c["kind_warning"]:
+            print(f"    warning: {c['kind_warning']}")
 
 
 def _curriculum(view: Any) -> dict[str, Any]:

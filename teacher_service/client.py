@@ -198,9 +198,12 @@ class TeacherClient:
         assessments: AssessmentPlan | None = None,
     ) -> StudentInfo:
         """Add a student; IN/AGAIN need ``prior_from`` (a student id) or ``prior``;
-        classroom-again needs ``from_pool``: the kinds of elders it may learn from (``()``:
-        every elder of the classroom's pool). ``assessments``: the assessments it takes
-        (classroom teaching; a classroom-again student's follows its hyperparameters)."""
+        classroom-again learns from the classroom's pool: ``from_pool`` names the kinds of
+        elders it may learn from (``None``, the default, or ``()``: every elder).
+        ``assessments``: the assessments it takes (classroom teaching). A classroom-again
+        student's pre-test follows its hyperparameters ``pretest_grid`` and
+        ``pretrain_episodes``, which must be the elders' (a plan only adds its ``kind``
+        and ``join_pool``)."""
         return self._run(
             calls.add_student(
                 classroom_id,

@@ -461,14 +461,14 @@ def pool_member_to_proto(member: PoolMember) -> pb.PoolMember:
 
 
 def pool_member_from_proto(message: pb.PoolMember) -> PoolMember:
-    """A pool member as a client sees it: ``elder`` holds the profiles, the pre-test
-    episode and the number of prior GMMs (not the GMMs themselves)."""
+    """A pool member as a client sees it: ``elder`` holds the profiles and the pre-test
+    episode, and no ``"prior"``: the wire carries only its number of GMMs, which is
+    ``prior_gmms`` (a placeholder prior would read like data)."""
     elder = {
         "name": message.student_id,
         "pretest": list(message.pretest),
         "final": list(message.final),
         "pretest_episode": int(message.pretest_episode),
-        "prior": {"gmms": [None] * message.prior_gmms},
     }
     return PoolMember(
         message.student_id,
@@ -478,4 +478,5 @@ def pool_member_from_proto(message: pb.PoolMember) -> PoolMember:
         elder,
         message.pretest_score,
         message.final_score,
+        int(message.prior_gmms),
     )

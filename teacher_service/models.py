@@ -234,16 +234,17 @@ class PoolMember:
     episodes: int
     """Episodes it had run when it joined."""
     elder: dict[str, Any]
-    """``Elder.to_dict()``: its prior, pre-test (with its episode) and final profiles."""
+    """In the service, ``Elder.to_dict()``: its prior, pre-test (with its episode) and
+    final profiles. From ``GetPool`` (a client's copy), the same without ``"prior"``:
+    the wire sends only the prior's size (:attr:`prior_gmms`), so that nothing here
+    reads like a curriculum that is not there."""
     pretest_score: float
     """Sum of its normalised pre-test profile (returns mapped to [0, 1], clipped)."""
     final_score: float
     """Sum of its normalised final profile."""
+    prior_gmms: int
+    """The number of GMMs of its prior (C_raw), the curriculum it teaches."""
 
     @property
     def pretest_episode(self) -> int:
         return int(self.elder["pretest_episode"])
-
-    @property
-    def prior_gmms(self) -> int:
-        return len(self.elder["prior"]["gmms"])

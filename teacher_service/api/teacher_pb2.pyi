@@ -206,7 +206,8 @@ class TeacherSpec(_message.Message):
     HYPERPARAMETERS_FIELD_NUMBER: _builtins.int
     algorithm: _builtins.str
     """One of: random, oracle, alp-gmm, in-p, in-t, in-r, again-p, again-t, again-r,
-    classroom-again (classroom teaching: needs PriorSource.classroom).
+    classroom-again (classroom teaching: learns from the classroom's pool, see
+    PriorSource.classroom).
     """
     seed: _builtins.int
     """The teacher's seed; the whole sequence of tasks is a function of it and the reports."""
@@ -331,6 +332,8 @@ class PriorSource(_message.Message):
         """The classroom's pool of elders (classroom teaching, teacher "classroom-again" only):
         the pool as it is at AddStudent time is frozen for this student's life; the
         service picks the elder itself when the student's pre-test assessment arrives.
+        A classroom-again student added with no PriorSource at all takes the whole pool,
+        as with an empty FromClassroom.
         """
 
     def __init__(
@@ -621,8 +624,12 @@ class PoolMember(_message.Message):
     """
     final_score: _builtins.float
     episodes: _builtins.int
-    """Episodes it had run when it joined, and the GMMs of its prior (C_raw)."""
+    """Episodes it had run when it joined."""
     prior_gmms: _builtins.int
+    """The number of GMMs of its prior (C_raw, the curriculum it teaches), as frozen when
+    it joined. The prior itself is not sent (ExportPrior gives the student's current
+    one, which may have grown since).
+    """
     position: _builtins.int
     """Position in the pool (0 first); the pool only grows."""
     @_builtins.property
@@ -1022,21 +1029,24 @@ class AddStudentRequest(_message.Message):
     def teacher(self) -> Global___TeacherSpec: ...
     @_builtins.property
     def prior(self) -> Global___PriorSource:
-        """Required for IN and AGAIN teachers (from_student or uploaded) and for
-        classroom-again (classroom), refused for the others.
+        """Required for IN and AGAIN teachers (from_student or uploaded). classroom-again takes
+        classroom, or nothing: absent means the whole pool, like an empty
+        FromClassroom.kinds. Refused for the others.
         """
 
     @_builtins.property
     def assessments(self) -> Global___AssessmentPlan:
-        """Classroom errors: INVALID_ARGUMENT for classroom-again without PriorSource.classroom,
+        """Classroom errors: INVALID_ARGUMENT for classroom-again with from_student or uploaded,
         PriorSource.classroom for another teacher, a bad plan (pretest_grid < 1, a grid of more
         than 10^6 tasks, a malformed kind), join_pool for a teacher that fits no GMMs, a plan
         disagreeing with classroom-again's hyperparameters; FAILED_PRECONDITION for an empty
-        pool, no elder of the kinds asked for, or none whose pre-test was taken at the
-        student's pretrain_episodes.
+        pool, no elder of the kinds asked for, or none whose pre-test was taken as the
+        student's will be (on its pretest_grid after its pretrain_episodes: the message names
+        the student's and the elders' values).
         Assessments this student takes (classroom teaching). A classroom-again student's
-        plan follows its hyperparameters pretest_grid and pretrain_episodes (a plan given
-        here must agree; its join_pool and kind are kept). Absent: none for other teachers.
+        pre-test follows its hyperparameters pretest_grid and pretrain_episodes, which must
+        be the elders' (a plan given here must agree with them; its join_pool and kind are
+        kept). Absent: none for other teachers.
         """
 
     def __init__(

@@ -236,7 +236,9 @@ class Registry:
     ) -> StudentInfo:
         """Add a student; its prior is ``prior`` (uploaded), ``prior_from``'s export, or
         (classroom-again) the classroom's pool, restricted to the kinds ``from_pool``
-        names (all when empty); ``assessments``: the assessments it takes."""
+        names (all when empty or None: a classroom-again student needs no other prior
+        source, so leaving it out means the whole pool); ``assessments``: the
+        assessments it takes."""
         self.durability.check_usable()
         check_id("student", student_id)
         classroom = self._classroom(classroom_id)
@@ -246,6 +248,12 @@ class Registry:
             raise ValueError(
                 "give one prior source: an uploaded prior, a student to take it from, or "
                 "the classroom's pool"
+            )
+        if needs_classroom(spec.algorithm) and (prior is not None or prior_from is not None):
+            raise ValueError(
+                f"teacher {spec.algorithm!r} chooses its prior among the classroom's "
+                "elders: give it no prior source (the whole pool) or the pool's kinds "
+                "(PriorSource.classroom), not an uploaded prior or another student's"
             )
         origin = ""
         stored_prior: StoredPrior | None = prior
@@ -261,15 +269,14 @@ class Registry:
             )
         plan = assessments
         if needs_classroom(spec.algorithm):
-            if from_pool is None:
-                raise ValueError(
-                    f"teacher {spec.algorithm!r} chooses its prior among the classroom's "
-                    "elders: add it with the classroom's pool as its prior source"
-                )
-            plan = self._classroom_plan(spec, assessments)
-            stored_prior = self.pools.frozen_for(classroom_id, from_pool, plan.pretrain_episodes)
-            kinds = ",".join(sorted(set(from_pool)))
-            origin = f"classroom:{kinds}" if kinds else "classroom"
+            kinds = () if from_pool is None else tuple(from_pool)
+            grid, pretrain = self._classroom_pretest(spec)
+            # The pool first: a plan copied from the elders' but no hyperparameters is the
+            # likely mistake, and the pool's refusal names the elders' values to set.
+            stored_prior = self.pools.frozen_for(classroom_id, kinds, grid, pretrain, classroom.dim)
+            plan = self._classroom_plan(grid, pretrain, assessments)
+            names = ",".join(sorted(set(kinds)))
+            origin = f"classroom:{names}" if names else "classroom"
         elif from_pool is not None:
             raise ValueError(
                 f"only classroom teachers take the classroom's pool as prior source, not "
@@ -324,11 +331,17 @@ class Registry:
             return student.info()
 
     @staticmethod
-    def _classroom_plan(spec: TeacherSpec, given: AssessmentPlan | None) -> AssessmentPlan:
-        """A classroom-again student's plan: its teacher's pre-test, the given label and
-        join_pool (a given grid or pre-training length must agree with the teacher's)."""
+    def _classroom_pretest(spec: TeacherSpec) -> tuple[int, int]:
+        """A classroom-again student's ``pretest_grid`` and ``pretrain_episodes``: its
+        hyperparameters (defaults included) set its pre-test, not an AssessmentPlan."""
         values = {**teacher_hyperparameters(spec.algorithm), **spec.hyperparameters}
-        grid, pretrain = int(values["pretest_grid"]), int(values["pretrain_episodes"])
+        return int(values["pretest_grid"]), int(values["pretrain_episodes"])
+
+    @staticmethod
+    def _classroom_plan(grid: int, pretrain: int, given: AssessmentPlan | None) -> AssessmentPlan:
+        """A classroom-again student's plan: its hyperparameters' pre-test, the given label
+        and join_pool (a given grid or pre-training length must agree with them). Called
+        once the pool has accepted ``grid`` and ``pretrain``, so they are the elders'."""
         if given is not None:
             for name, ours, theirs in (
                 ("pretest_grid", grid, given.pretest_grid),
@@ -337,7 +350,9 @@ class Registry:
                 if theirs and theirs != ours:
                     raise ValueError(
                         f"the assessment plan's {name} ({theirs}) differs from the "
-                        f"teacher's hyperparameter ({ours}); leave it 0 or make them agree"
+                        f"student's hyperparameter {name} ({ours}), which sets a "
+                        "classroom-again student's pre-test (and agrees with its elders'): "
+                        f"leave the plan's {name} 0 or set it to {ours}"
                     )
         join = given is not None and given.join_pool
         return AssessmentPlan(grid, pretrain, join, "" if given is None else given.kind)

@@ -8,10 +8,11 @@ final assessment arrives (if its plan says ``join_pool``) or when it is marked
 ``pool`` table in the same transaction as the event or request that made a student join.
 
 A classroom-again student takes the pool as it is when it is added (restricted to some
-kinds, and to elders whose pre-test was taken at its own ``pretrain_episodes``), and
-keeps that copy for its life: its teacher's state is tied to its classroom (a
-fingerprint), so a restart must rebuild it with the very same elders. The copy is
-stored as the student's prior (a :class:`~teacher_service.teachers.classroom.FrozenPool`).
+kinds, and to elders whose pre-test was taken as its own will be: on its ``pretest_grid``
+after its ``pretrain_episodes``), and keeps that copy for its life: its teacher's state
+is tied to its classroom (a fingerprint), so a restart must rebuild it with the very
+same elders. The copy is stored as the student's prior (a
+:class:`~teacher_service.teachers.classroom.FrozenPool`).
 
 On the registry's event loop only.
 """
@@ -19,6 +20,7 @@ On the registry's event loop only.
 from __future__ import annotations
 
 import logging
+from collections import Counter
 from collections.abc import Sequence
 from dataclasses import replace
 from typing import TYPE_CHECKING, Any
@@ -33,7 +35,7 @@ from teacher_service.teachers.task_space import RewardRange
 if TYPE_CHECKING:
     from teacher_service.registry.student import Student
 
-__all__ = ["Pools", "choice_of", "classroom_of", "elder_of"]
+__all__ = ["Pools", "choice_of", "classroom_of", "elder_of", "pretest_grid_of"]
 
 log = logging.getLogger("teacher_service")
 
@@ -56,6 +58,7 @@ def _member(
         elder.to_dict(),
         sum(reward_range.normalise(float(r)) for r in elder.pretest),
         sum(reward_range.normalise(float(r)) for r in elder.final),
+        len(elder.prior.gmms),
     )
 
 
@@ -138,10 +141,17 @@ class Pools:
         return member, op
 
     def frozen_for(
-        self, classroom_id: str, kinds: Sequence[str], pretrain_episodes: int
+        self,
+        classroom_id: str,
+        kinds: Sequence[str],
+        pretest_grid: int,
+        pretrain_episodes: int,
+        dim: int,
     ) -> FrozenPool:
         """The stored prior of a new classroom-again student: the elders of ``kinds``
-        (every kind when empty) whose pre-test was taken at ``pretrain_episodes``."""
+        (every kind when empty) whose pre-test was taken as the student's will be (on a
+        grid of ``pretest_grid`` points per dimension after ``pretrain_episodes``), since
+        only profiles of the same tasks at the same episode can be compared."""
         members = self.members(classroom_id)
         if not members:
             raise FailedPreconditionError(
@@ -156,16 +166,57 @@ class Pools:
                 f"the pool of classroom {classroom_id!r} has no elder of the kinds "
                 f"{sorted(wanted)}; its kinds are {known}"
             )
-        comparable = [m for m in of_kind if m.pretest_episode == pretrain_episodes]
+        setting = {
+            m.student_id: (
+                pretest_grid_of(self._elders[classroom_id, m.student_id].pretest.size, dim),
+                m.pretest_episode,
+            )
+            for m in of_kind
+        }
+        ours = (pretest_grid, pretrain_episodes)
+        comparable = [m for m in of_kind if setting[m.student_id] == ours]
         if not comparable:
-            episodes = sorted({m.pretest_episode for m in of_kind})
+            which = f"kinds {sorted(wanted)} of " if wanted else ""
             raise FailedPreconditionError(
-                f"no elder of classroom {classroom_id!r} took its pre-test at episode "
-                f"{pretrain_episodes} (this student's pretrain_episodes); theirs were at "
-                f"{episodes}: their profiles would not be comparable"
+                _mismatch(f"the elders of {which}classroom {classroom_id!r}", ours, setting)
             )
         elders = tuple(self._elders[classroom_id, m.student_id] for m in comparable)
         return FrozenPool(tuple(sorted(wanted)), elders)
+
+
+def pretest_grid_of(size: int, dim: int) -> int:
+    """The ``pretest_grid`` of a pre-test profile of ``size`` returns in ``dim``
+    dimensions (an elder stores its profile, not its grid: ``size = pretest_grid ** dim``);
+    0 if no grid has that many tasks."""
+    guess = round(size ** (1 / dim)) if size and dim > 0 else 0
+    for grid in (guess - 1, guess, guess + 1):
+        if grid >= 1 and grid**dim == size:
+            return grid
+    return 0
+
+
+def _mismatch(elders: str, ours: tuple[int, int], setting: dict[str, tuple[int, int]]) -> str:
+    """Why no elder is comparable with a new student, naming the hyperparameters to set:
+    a classroom-again student's pre-test follows its hyperparameters alone, so a new user
+    who passes the elders' AssessmentPlan (and no hyperparameters) must be told so."""
+    names = ("pretest_grid", "pretrain_episodes")
+    counts = Counter(setting.values())
+    theirs = "; ".join(
+        f"pretest_grid = {grid}, pretrain_episodes = {episodes} ({n} elder{'s' * (n != 1)})"
+        for (grid, episodes), n in counts.most_common()
+    )
+    target = counts.most_common(1)[0][0]
+    fix = ", ".join(
+        f"{name}={value}"
+        for name, value, own in zip(names, target, ours, strict=True)
+        if value != own
+    )
+    return (
+        f"this classroom-again student's pre-test would not be comparable with its elders': "
+        f"its hyperparameters say pretest_grid = {ours[0]}, pretrain_episodes = {ours[1]}; "
+        f"{elders} took theirs with {theirs}. Its pre-test follows its hyperparameters "
+        f"(an AssessmentPlan does not set it): add it with the hyperparameters {fix}"
+    )
 
 
 def elder_of(student: Student) -> Elder:

@@ -10,6 +10,7 @@ import numpy as np
 import pytest
 
 from orchestration.cli import build_parser, main
+from teacher_service.models import AssessmentPlan
 from teacher_service.testing import running_service
 
 
@@ -91,6 +92,17 @@ def test_shows_the_pool_and_each_classroom_students_choice(
             client.add_student(
                 "toys", sid, "classroom-again", seed=3, hyperparameters=NEW_STUDENT, from_pool=()
             )
+        # Two elders of kind r2 in a pool of four: k = 3 lets an r0 elder win, k = 2 not.
+        for sid, k in (("few-r2", 3), ("enough-r2", 2)):
+            client.add_student(
+                "toys",
+                sid,
+                "classroom-again",
+                seed=3,
+                hyperparameters={**NEW_STUDENT, "k": k},
+                from_pool=(),
+                assessments=AssessmentPlan(0, 0, kind="r2"),
+            )
         learner = toy(2)
         drive(client, "toys", "chosen", learner, PRETRAIN)
         tasks = client.assessment_plan("toys", "chosen").tasks
@@ -107,8 +119,20 @@ def test_shows_the_pool_and_each_classroom_students_choice(
             n.elder for n in ack.choice.neighbours
         ]
         assert report["choices"]["waiting"]["elder"] == ""
+        warning = (
+            "k = 3 but only 2 of its 4 elders are of kind r2: elders of other kinds can be chosen"
+        )
+        assert report["choices"]["few-r2"]["kind"] == "r2"
+        assert report["choices"]["few-r2"]["kind_warning"] == warning
+        assert report["choices"]["enough-r2"]["kind_warning"] == ""
+        assert report["choices"]["waiting"]["kind_warning"] == ""  # no kind to compare with
         assert main(["status", "--address", client.address, "toys"]) == 0
         out = capsys.readouterr().out
         assert "pool: 4 elders" in out and "elder-r2-1" in out
         assert f"chosen: chose {ack.choice.elder} at episode {PRETRAIN}" in out
         assert "waiting: no elder chosen yet (among 4 elders, k = 2)" in out
+        assert out.count("warning: ") == 1
+        assert (
+            f"few-r2: no elder chosen yet (among 4 elders, k = 3); pre-test after {PRETRAIN}" in out
+        )
+        assert f"    warning: {warning}\n" in out

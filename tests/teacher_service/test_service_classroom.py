@@ -9,6 +9,7 @@ from typing import Any
 import grpc
 import pytest
 
+from teacher_service import convert
 from teacher_service.api import teacher_pb2 as pb
 from teacher_service.errors import AlreadyExistsError, FailedPreconditionError, NotFoundError
 from teacher_service.models import AssessmentPlan
@@ -48,6 +49,9 @@ def test_finished_students_join_the_pool_in_order(pooled: tuple[Any, list[str]])
     for member in members:
         assert member.pretest_episode == PRETRAIN and member.episodes == 400
         assert member.prior_gmms > 0
+        assert member.prior_gmms == len(client.export_prior("room", member.student_id).gmms)
+        # The wire carries the prior's size only: no placeholder prior that reads like data.
+        assert "prior" not in member.elder
         assert len(member.elder["pretest"]) == CELLS**2
         assert member.final_score > member.pretest_score >= 0
     assert client.get_student("room", names[0]).in_pool
@@ -176,9 +180,16 @@ def test_bad_assessments_are_refused_by_name_and_store_nothing(
 
 
 def test_bad_students_are_refused_by_name(pooled: tuple[Any, list[str]]) -> None:
-    client, _ = pooled
-    with pytest.raises(ValueError, match="add it with the classroom's pool"):
-        client.add_student("room", "x1", "classroom-again", seed=1, hyperparameters=NEW_STUDENT)
+    client, names = pooled
+    with pytest.raises(ValueError, match="chooses its prior among the classroom's elders"):
+        client.add_student(
+            "room",
+            "x1",
+            "classroom-again",
+            seed=1,
+            hyperparameters=NEW_STUDENT,
+            prior_from=names[0],
+        )
     with pytest.raises(ValueError, match="only classroom teachers take the classroom's pool"):
         client.add_student("room", "x2", "alp-gmm", seed=1, from_pool=())
     with pytest.raises(FailedPreconditionError, match="no elder of the kinds \\['r9'\\]"):
@@ -190,7 +201,7 @@ def test_bad_students_are_refused_by_name(pooled: tuple[Any, list[str]]) -> None
             hyperparameters=NEW_STUDENT,
             from_pool=("r9",),
         )
-    with pytest.raises(FailedPreconditionError, match="took its pre-test at episode 50"):
+    with pytest.raises(FailedPreconditionError, match="pretrain_episodes = 50"):
         client.add_student(
             "room",
             "x4",
@@ -216,10 +227,96 @@ def test_bad_students_are_refused_by_name(pooled: tuple[Any, list[str]]) -> None
     client.create_classroom("empty", LOW, HIGH, reward_range=REWARDS)
     with pytest.raises(FailedPreconditionError, match="pool of classroom 'empty' is empty"):
         client.add_student("empty", "x7", "classroom-again", seed=1, from_pool=())
-    names = {s.student_id for s in client.get_classroom("room").students}
-    assert not names & {"x1", "x2", "x3", "x4", "x5", "x6"}
+    added = {s.student_id for s in client.get_classroom("room").students}
+    assert not added & {"x1", "x2", "x3", "x4", "x5", "x6"}
     with pytest.raises(NotFoundError):
         client.pool("nowhere")
+
+
+def test_a_plan_alone_is_refused_naming_the_hyperparameters_to_set(
+    pooled: tuple[Any, list[str]],
+) -> None:
+    """A new user passes the elders' AssessmentPlan and no hyperparameters: the pre-test
+    follows the hyperparameters (defaults 15 and 20000), so the refusal must name them,
+    the student's values and the elders' ones."""
+    client, _ = pooled
+    elders = f"pretest_grid = {CELLS}, pretrain_episodes = {PRETRAIN} (4 elders)"
+    with pytest.raises(FailedPreconditionError) as raised:
+        client.add_student(
+            "room",
+            "y1",
+            "classroom-again",
+            seed=1,
+            hyperparameters=FAST,
+            assessments=AssessmentPlan(CELLS, PRETRAIN, kind="r2"),
+        )
+    message = str(raised.value)
+    assert "its hyperparameters say pretest_grid = 15, pretrain_episodes = 20000" in message
+    assert elders in message
+    assert f"add it with the hyperparameters pretest_grid={CELLS}, pretrain_episodes=" in message
+    # Only the grid differs: the refusal names it alone (it was a bare profile-length error).
+    with pytest.raises(FailedPreconditionError) as raised:
+        client.add_student(
+            "room",
+            "y2",
+            "classroom-again",
+            seed=1,
+            hyperparameters={**NEW_STUDENT, "pretest_grid": CELLS + 1},
+        )
+    message = str(raised.value)
+    assert f"pretest_grid = {CELLS + 1}, pretrain_episodes = {PRETRAIN}" in message
+    assert elders in message
+    assert message.endswith(f"add it with the hyperparameters pretest_grid={CELLS}")
+    with pytest.raises(
+        FailedPreconditionError, match=f"hyperparameters pretrain_episodes={PRETRAIN}$"
+    ):
+        client.add_student(
+            "room",
+            "y3",
+            "classroom-again",
+            seed=1,
+            hyperparameters={**NEW_STUDENT, "pretrain_episodes": 50},
+            from_pool=("r0",),
+        )
+    # With the elders' values as hyperparameters, the same plan is accepted.
+    info = client.add_student(
+        "room",
+        "y4",
+        "classroom-again",
+        seed=1,
+        hyperparameters=NEW_STUDENT,
+        assessments=AssessmentPlan(CELLS, PRETRAIN, kind="r2"),
+    )
+    assert info.assessments is not None and info.assessments.kind == "r2"
+    added = {s.student_id for s in client.get_classroom("room").students}
+    assert not added & {"y1", "y2", "y3"}
+
+
+def test_no_prior_source_is_the_whole_pool_like_an_empty_one(
+    pooled: tuple[Any, list[str]],
+) -> None:
+    """from_pool=None (the default) and from_pool=() both mean every elder, and so does an
+    AddStudentRequest without PriorSource (what another language's client sends)."""
+    client, names = pooled
+    client.add_student("room", "all-none", "classroom-again", seed=2, hyperparameters=NEW_STUDENT)
+    client.add_student(
+        "room", "all-empty", "classroom-again", seed=2, hyperparameters=NEW_STUDENT, from_pool=()
+    )
+    raw = pb.AddStudentRequest(
+        classroom_id="room",
+        student_id="all-raw",
+        teacher=pb.TeacherSpec(
+            algorithm="classroom-again",
+            seed=2,
+            hyperparameters=convert.hyperparameters_to_proto(NEW_STUDENT),
+        ),
+    )
+    assert not raw.HasField("prior")
+    client._stub.AddStudent(raw, timeout=10)
+    for sid in ("all-none", "all-empty", "all-raw"):
+        assert client.get_student("room", sid).prior_origin == "classroom"
+        choice = client.curriculum("room", sid).classroom_choice
+        assert choice is not None and choice.elders == tuple(names), sid
 
 
 def test_a_student_can_be_marked_into_the_pool() -> None:
