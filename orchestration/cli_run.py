@@ -14,23 +14,37 @@ lives in object storage (``--storage``; credentials from the environment)::
     ray job submit --address http://HEAD:8265 --working-dir . -- \\
         classroom run --preset paper-default --ray-address auto \\
         --teacher TEACHER_HOST:50051 --storage s3://my-bucket/studies/paper-default
+
+Before a walker experiment starts (and with ``--dry-run``) it prints the estimated
+CPU-hours from this machine's SAC speed at the experiment's settings, calibrated in a few
+seconds the first time and cached per machine (``--no-calibrate``: the speed we measured
+on our own CPU instead; ``--calibration-cache PATH`` or ``CLASSROOM_CALIBRATION_CACHE``
+moves the cache from ``$XDG_CACHE_HOME/classroom/calibration.json``).
 """
 
 from __future__ import annotations
 
 import argparse
+import os
 import signal
 import sys
 import threading
 from importlib import resources
 from pathlib import Path
-from typing import Any
+from typing import TYPE_CHECKING, Any
+
+if TYPE_CHECKING:
+    from student_worker.calibration import Calibration
 
 __all__ = [
+    "CALIBRATION_CACHE_ENV",
+    "OUR_STEPS_MEASURED_ON",
     "OUR_STEPS_PER_CPU_S",
     "PAPER_STEPS_PER_CPU_S",
+    "calibration_cache",
     "cost_estimate",
     "load_preset",
+    "measured_speed",
     "preset_names",
     "register",
 ]
@@ -41,28 +55,108 @@ PAPER_STEPS_PER_CPU_S = 20_000_000 / (30 * 3600)
 OUR_STEPS_PER_CPU_S = {"fp32": 154.0, "bf16": 436.0}
 """Our SAC walker's training speed at the paper's settings, env steps/s on one thread, by
 precision: ``benchmarks/sac_speed.py --settings paper`` on an AMD EPYC with AVX512-BF16
-(2 shared cores, best of 3 rounds; 2026-12-17). An AVX2-only EPYC measured 195 in fp32."""
+(2 shared cores, best of 3 rounds; 2026-12-17). An AVX2-only EPYC measured 195 in fp32.
+
+Only the fallback of :func:`cost_estimate`: it holds for that CPU and the paper's
+settings, so the estimate uses this machine's own calibration
+(:mod:`student_worker.calibration`) whenever it can, and says so when it cannot."""
+
+OUR_STEPS_MEASURED_ON = "an AMD EPYC with AVX512-BF16 on 2026-12-17 with benchmarks/sac_speed.py"
+"""Where :data:`OUR_STEPS_PER_CPU_S` comes from, as the fallback estimate says it."""
+
+CALIBRATION_CACHE_ENV = "CLASSROOM_CALIBRATION_CACHE"
+"""Environment variable naming the calibration cache file (``--calibration-cache`` wins)."""
 
 
-def cost_estimate(units: int, num_cpus: float, sac: dict[str, Any]) -> str:
-    """The CPU-hours of ``units`` walker env steps with our SAC, in the precision that
-    ``sac`` resolves to on this machine, beside the paper's own cost."""
+def cost_estimate(
+    units: int,
+    num_cpus: float,
+    sac: dict[str, Any],
+    measured: Calibration | None = None,
+    why_not_measured: str = "",
+) -> str:
+    """The CPU-hours of ``units`` walker env steps with our SAC, beside the paper's cost.
+
+    The rate is ``measured``, this machine's calibration at the experiment's settings, when
+    there is one; otherwise :data:`OUR_STEPS_PER_CPU_S` in the precision that ``sac``
+    resolves to on this machine, and the line says where that constant was measured and
+    (``why_not_measured``) why this machine was not.
+    """
     from student_worker.sac.config import SACConfig, resolve_precision
 
-    config = SACConfig.from_dict({**SACConfig().to_dict(), **sac})
-    precision = resolve_precision(config).precision
-    ours = units / OUR_STEPS_PER_CPU_S[precision] / 3600 * num_cpus
+    if measured is not None:
+        precision, rate = measured.precision, measured.steps_per_s
+        when = (
+            f"cached from {measured.measured_on}"
+            if measured.cached
+            else f"calibrated in {measured.took_s:.1f} s"
+        )
+        source = (
+            f"on this machine ({rate:.0f} env steps/s per CPU at this experiment's settings, "
+            f"measured on this machine: {measured.machine}, {when})"
+        )
+    else:
+        config = SACConfig.from_dict({**SACConfig().to_dict(), **sac})
+        precision = resolve_precision(config).precision
+        rate = OUR_STEPS_PER_CPU_S[precision]
+        why = f"; {why_not_measured}" if why_not_measured else ""
+        source = (
+            f"({rate:.0f} env steps/s per CPU at the paper's settings, measured on "
+            f"{OUR_STEPS_MEASURED_ON}, not on this machine{why})"
+        )
+    ours = units / rate / 3600 * num_cpus
     paper = units / PAPER_STEPS_PER_CPU_S / 3600 * num_cpus
 
     def hours(h: float) -> str:
         return f"{h:,.{0 if h >= 10 else 1}f}"
 
     return (
-        f"estimated cost: {hours(ours)} CPU-hours for our SAC in {precision} on this machine "
-        f"({OUR_STEPS_PER_CPU_S[precision]:.0f} env steps/s per CPU at the paper's settings, "
-        f"measured); the paper's code: {hours(paper)} CPU-hours "
+        f"estimated cost: {hours(ours)} CPU-hours for our SAC in {precision} {source}; "
+        f"the paper's code: {hours(paper)} CPU-hours "
         f"({PAPER_STEPS_PER_CPU_S:.0f} env steps/s, 20M steps in 30 h)"
     )
+
+
+def calibration_cache(explicit: Path | None) -> Path:
+    """The calibration cache file: ``explicit`` (``--calibration-cache``), else
+    :data:`CALIBRATION_CACHE_ENV`, else the user's cache folder. The one place that
+    reads the environment for it (the calibration itself is given the path)."""
+    from student_worker.calibration import default_cache_path
+
+    if explicit is not None:
+        return explicit
+    named = os.environ.get(CALIBRATION_CACHE_ENV, "")
+    return Path(named) if named else default_cache_path(os.environ, Path.home())
+
+
+def measured_speed(spec: Any, cache: Path | None) -> tuple[Calibration | None, str]:
+    """This machine's calibration at ``spec``'s walker and SAC settings (cached in
+    ``cache``), or None and why not: not a walker, not a CPU run, or a failed measurement
+    (the estimate then falls back to :data:`OUR_STEPS_PER_CPU_S`; the run goes on)."""
+    from student_worker.calibration import CalibrationSettings, calibrated
+    from student_worker.kinds import student_kind
+
+    walker = student_kind(spec.student).walker_body
+    if walker is None:
+        return None, f"{spec.student} is not a walker"
+    settings = CalibrationSettings.from_sac(spec.sac, walker)
+    if settings.device != "cpu":
+        return None, f"its SAC trains on {settings.device}; the calibration times CPUs"
+
+    def before_measuring() -> None:
+        from student_worker.heap import retain_freed_heap
+
+        print(
+            "calibrating this machine's SAC speed at this experiment's settings "
+            "(a few seconds, once per machine and settings)",
+            file=sys.stderr,
+        )
+        retain_freed_heap()  # as the workers do (student_worker/worker.py)
+
+    try:
+        return calibrated(settings, cache, on_measure=before_measuring), ""
+    except Exception as error:  # an estimate is no reason to stop a run
+        return None, f"calibration failed: {type(error).__name__}: {error}"
 
 
 def preset_names() -> list[str]:
@@ -132,6 +226,19 @@ def register(subparsers: Any) -> None:
     parser.add_argument(
         "--dry-run", action="store_true", help="print the run graph and the estimate, run nothing"
     )
+    parser.add_argument(
+        "--no-calibrate",
+        action="store_true",
+        help="walkers: estimate the cost from the speed we measured on our CPU, without "
+        "calibrating this machine's (a few seconds, the first time per machine)",
+    )
+    parser.add_argument(
+        "--calibration-cache",
+        type=Path,
+        metavar="PATH",
+        help=f"the calibration cache file (default: ${CALIBRATION_CACHE_ENV}, else "
+        "$XDG_CACHE_HOME/classroom/calibration.json, else ~/.cache/classroom/...)",
+    )
     parser.set_defaults(handler=run)
 
 
@@ -156,6 +263,11 @@ def run(args: argparse.Namespace) -> int:
         if args.seeds < 1:
             raise ValueError("--seeds must be >= 1")
         spec = dataclasses.replace(spec, seeds=spec.seeds[: args.seeds])
+    from student_worker.storage import Storage, check_storage_uri
+
+    uri = args.storage or spec.storage or None
+    if uri is not None:  # refused before the seconds of a calibration
+        uri = check_storage_uri(uri)
     graph = build_run_graph(spec)
     units = sum(s.cost for s in graph.stages.values())
     print(
@@ -169,7 +281,13 @@ def run(args: argparse.Namespace) -> int:
     from student_worker.kinds import ENV_STEPS, student_kind
 
     if student_kind(spec.student).unit == ENV_STEPS:  # the paper's cost is per env step
-        print(cost_estimate(units, spec.resources.num_cpus, spec.sac), file=sys.stderr)
+        measured, why_not = (
+            (None, "--no-calibrate")
+            if args.no_calibrate
+            else measured_speed(spec, calibration_cache(args.calibration_cache))
+        )
+        line = cost_estimate(units, spec.resources.num_cpus, spec.sac, measured, why_not)
+        print(line, file=sys.stderr)
     if spec.classroom is not None:
         print(_assessment_cost(spec, graph), file=sys.stderr)
     if args.dry_run:
@@ -180,7 +298,6 @@ def run(args: argparse.Namespace) -> int:
 
     from orchestration.experiment import RunOptions, run_experiment
     from orchestration.layout import ExperimentFolder
-    from student_worker.storage import Storage, check_storage_uri
 
     token = None
     if args.token_file:
@@ -188,9 +305,6 @@ def run(args: argparse.Namespace) -> int:
 
         token = read_token_file(args.token_file)
     out = args.out or Path("results") / spec.name
-    uri = args.storage or spec.storage or None
-    if uri is not None:
-        uri = check_storage_uri(uri)
     stop = _stop_on_first_interrupt()
     try:
         outcome = run_experiment(

@@ -99,7 +99,8 @@ def test_the_walker_classroom_presets_are_costed_by_the_dry_run(capsys):
     from orchestration.cli import main
 
     for body in ("default", "short"):
-        assert main(["run", "--preset", f"classroom-walker-{body}", "--dry-run"]) == 0
+        command = ["run", "--preset", f"classroom-walker-{body}", "--dry-run", "--no-calibrate"]
+        assert main(command) == 0
         captured = capsys.readouterr()
         assert f"'classroom-walker-{body}': walker-{body}" in captured.err
         assert "the paper's code: 2,040 CPU-hours" in captured.err
@@ -108,10 +109,10 @@ def test_the_walker_classroom_presets_are_costed_by_the_dry_run(capsys):
         assert "classroom-again-mm.s29:classroom: to 10000000 env steps after" in captured.out
 
 
-def test_the_cost_estimate_uses_our_measured_speed_in_the_precision_this_machine_picks(
+def test_uncalibrated_the_estimate_uses_our_speed_in_the_precision_this_machine_picks(
     monkeypatch,
 ):
-    from orchestration.cli_run import OUR_STEPS_PER_CPU_S, cost_estimate
+    from orchestration.cli_run import OUR_STEPS_MEASURED_ON, OUR_STEPS_PER_CPU_S, cost_estimate
     from student_worker import hardware
 
     steps = 20_000_000
@@ -121,5 +122,6 @@ def test_the_cost_estimate_uses_our_measured_speed_in_the_precision_this_machine
         hours = steps / OUR_STEPS_PER_CPU_S[precision] / 3600
         assert f"{hours:,.0f} CPU-hours for our SAC in {precision}" in line
         assert "the paper's code: 30 CPU-hours" in line
+        assert f"measured on {OUR_STEPS_MEASURED_ON}, not on this machine" in line
     # An explicit precision wins over the machine's.
     assert "in fp32" in cost_estimate(steps, 1.0, {"precision": "fp32"})
