@@ -35,8 +35,8 @@ test-slow: $(STAMP)
 demo: $(STAMP)
 	$(BIN)/classroom run --preset quickstart --out results/quickstart
 
-# The paper's Table 1 at toy scale on Ray (15 conditions x 30 seeds, 2.7M episodes, about
-# 26 minutes on 2 loaded CPUs); the report (results/toy-paper/report.md, figures/) is
+# The paper's Table 1 at toy scale on Ray (15 conditions x 30 seeds, 2.7M episodes: 26 to
+# 85 minutes on 2 cores, by CPU; README "toy-paper against the paper"); the report (results/toy-paper/report.md, figures/) is
 # written at the end.
 .PHONY: paper-toy
 paper-toy: $(STAMP)

@@ -1,7 +1,8 @@
 """The live progress display of ``classroom run``.
 
 On a terminal: one status line redrawn in place (runs done / running / queued, budget
-spent, the latest scores, ETA), with event lines (a run finished, failed) printed above
+spent, the rate measured since this command started, the latest scores, ETA), with
+event lines (a run finished, failed) printed above
 it. Elsewhere (a log file, ``ray job logs``): the same status as a plain line every
 ``log_every_s`` seconds, and the event lines.
 """
@@ -13,6 +14,7 @@ import shutil
 import sys
 import time
 from dataclasses import dataclass, field
+from collections.abc import Callable
 from typing import TextIO
 
 __all__ = ["Progress", "Snapshot", "format_duration"]
@@ -61,20 +63,25 @@ class Progress:
         stream: TextIO | None = None,
         interactive: bool | None = None,
         log_every_s: float = 30.0,
+        clock: Callable[[], float] = time.monotonic,
     ) -> None:
         self.stream = stream or sys.stderr
         self.interactive = self.stream.isatty() if interactive is None else interactive
         self.log_every_s = log_every_s
-        self.started = time.monotonic()
+        self._clock = clock
+        self.started = clock()
         self._start_used: float | None = None
         self._last_log = -math.inf
         self._drawn = False
 
     def line(self, snap: Snapshot) -> str:
-        elapsed = time.monotonic() - self.started
+        elapsed = self._clock() - self.started
         if self._start_used is None:
             self._start_used = snap.used
         gained = snap.used - self._start_used
+        # This machine's own speed, measured as it runs (a resume counts from where it
+        # started): the times quoted in the README come from other CPUs.
+        rate = f" at {_count(gained / elapsed)}/s" if gained > 0 and elapsed > 0 else ""
         remaining = snap.total - snap.used
         eta = remaining * elapsed / gained if gained > 0 else math.inf
         if snap.done and not snap.running and not snap.queued:
@@ -87,7 +94,7 @@ class Progress:
         failed = f", {snap.failed} failed" if snap.failed else ""
         return (
             f"runs {snap.done} done, {snap.running} running, {snap.queued} queued{failed} | "
-            f"{_count(snap.used)}/{_count(snap.total)} {snap.unit} ({pct:.0f}%) | "
+            f"{_count(snap.used)}/{_count(snap.total)} {snap.unit} ({pct:.0f}%){rate} | "
             f"elapsed {format_duration(elapsed)}, ETA {format_duration(eta)}{best}"
         )
 
@@ -99,7 +106,7 @@ class Progress:
             self.stream.flush()
             self._drawn = True
             return
-        now = time.monotonic()
+        now = self._clock()
         if force or now - self._last_log >= self.log_every_s:
             self._last_log = now
             self.stream.write(text + "\n")

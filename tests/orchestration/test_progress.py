@@ -27,6 +27,16 @@ def test_plain_lines_when_not_a_terminal():
     assert "ETA 0s" in lines[2] and "(100%)" in lines[2]
 
 
+def test_the_line_shows_the_rate_measured_since_the_command_started():
+    now = [100.0]
+    progress = Progress(io.StringIO(), interactive=False, clock=lambda: now[0])
+    assert " at " not in progress.line(_snap(used=200.0))  # nothing measured yet
+    now[0] = 104.0
+    line = progress.line(_snap(used=2600.0, total=10_000.0))
+    assert "2.6k/10.0k episodes (26%) at 600/s |" in line  # (2600 - 200) / 4 s
+    assert "ETA 12s" in line  # 7,400 to go at 600/s
+
+
 def test_terminal_redraws_one_line():
     out = io.StringIO()
     progress = Progress(out, interactive=True)
