@@ -29,8 +29,9 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from orchestration.spec import FIRST_RUN, SEED_ORDER, Condition, ExperimentSpec
+from orchestration.spec import FIRST_RUN, Condition, ExperimentSpec
 from student_worker.kinds import student_kind
+from teacher_service.teachers.factory import REGISTRATIONS
 
 __all__ = ["Run", "RunGraph", "Stage", "build_run_graph", "seed_sequence"]
 
@@ -100,6 +101,16 @@ def seed_sequence(root_seed: int, seed_id: int) -> np.random.SeedSequence:
     return np.random.SeedSequence(root_seed, spawn_key=(seed_id,))
 
 
+def _children(
+    root: np.random.SeedSequence,
+) -> tuple[np.random.SeedSequence, list[np.random.SeedSequence]]:
+    """A seed's student (child 0) and one child per registered seed slot (child 1 + slot:
+    a child's seed depends on its index alone, so new slots leave the others as they are)."""
+    slots = 1 + max(slot for r in REGISTRATIONS.values() for slot in r.seed_slots)
+    student, *conditions = root.spawn(1 + slots)
+    return student, conditions
+
+
 def _int_seed(seq: np.random.SeedSequence) -> int:
     return int(seq.generate_state(1, dtype=np.uint64)[0] >> np.uint64(1))
 
@@ -117,9 +128,7 @@ def build_run_graph(spec: ExperimentSpec) -> RunGraph:
         # Child 0 is the seed's student (the toy's grid layout: every condition of a seed
         # faces the same grid); child 1 + i belongs to condition i of Table 1, whether or
         # not the experiment runs it, so adding a condition never changes the others.
-        student_seq, *condition_seqs = seed_sequence(spec.root_seed, seed_id).spawn(
-            1 + len(SEED_ORDER)
-        )
+        student_seq, condition_seqs = _children(seed_sequence(spec.root_seed, seed_id))
         student_seed = _int_seed(student_seq)
 
         def make_run(
@@ -130,7 +139,7 @@ def build_run_graph(spec: ExperimentSpec) -> RunGraph:
             seqs: list[np.random.SeedSequence] = condition_seqs,
             student_seed: int = student_seed,
         ) -> Run:
-            teacher_seq, learner_seq = seqs[SEED_ORDER.index(condition)].spawn(2)
+            teacher_seq, learner_seq = seqs[condition.seed_slot].spawn(2)
             learner_seed = student_seed if shares_learner_seed else _int_seed(learner_seq)
             second = condition.is_second_run
             first_id = f"{FIRST_RUN}.s{seed_id:02d}"
@@ -203,11 +212,11 @@ def _classroom_graph(spec: ExperimentSpec) -> RunGraph:
     drawn = study.drawn_kinds
     for seed_id in spec.seeds:
         root = seed_sequence(spec.root_seed, seed_id)
-        student_seq, *condition_seqs = root.spawn(1 + len(SEED_ORDER))
+        student_seq, condition_seqs = _children(root)
         kind_seq = np.random.SeedSequence(spec.root_seed, spawn_key=(seed_id, KIND_CHILD))
         kind = drawn[int(np.random.default_rng(kind_seq).integers(len(drawn)))]
         for condition in spec.ordered_conditions():
-            teacher_seq, learner_seq = condition_seqs[SEED_ORDER.index(condition)].spawn(2)
+            teacher_seq, learner_seq = condition_seqs[condition.seed_slot].spawn(2)
             shared = _int_seed(student_seq)
             run = Run(
                 run_id=f"{condition.slug}.s{seed_id:02d}",

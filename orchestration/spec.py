@@ -35,6 +35,8 @@ from student_worker.kinds import STUDENT_KINDS, student_kind
 from student_worker.storage import check_storage_uri
 from student_worker.toy import ToyStudentConfig
 from teacher_service.teachers import TEACHER_NAMES, needs_classroom, teacher_hyperparameters
+from teacher_service.teachers import factory as roles
+from teacher_service.teachers.factory import REGISTRATIONS, role_of, teachers_with_role
 
 __all__ = [
     "BASELINES",
@@ -54,9 +56,10 @@ __all__ = [
 ]
 
 STUDENTS = tuple(STUDENT_KINDS)
-FIRST_RUN = "alp-gmm"
-SECOND_RUNS = ("in-p", "in-t", "in-r", "again-p", "again-t", "again-r")
-BASELINES = ("random", "oracle")
+(FIRST_RUN,) = teachers_with_role(roles.FIRST_RUN)
+"""The first run's teacher (ALP-GMM); roles are the teachers' registrations."""
+SECOND_RUNS = teachers_with_role(roles.SECOND_RUN)
+BASELINES = teachers_with_role(roles.BASELINE)
 FINE_TUNE = "fine-tune"
 MISMATCHED = "mismatched"
 _FINE_TUNE_FORMS = re.compile(r"^\s*([a-z-]+?)\s*(?:\(\s*fine-tune\s*\)|[ +:/]\s*fine-tune)\s*$")
@@ -96,23 +99,40 @@ class Condition:
 
     @property
     def is_second_run(self) -> bool:
-        return self.algorithm in SECOND_RUNS
+        return role_of(self.algorithm) == roles.SECOND_RUN
+
+    @property
+    def seed_slot(self) -> int:
+        """The child of each seed's seed sequence this condition owns (after the student's
+        child 0: it gets child ``1 + seed_slot``), from its teacher's registration
+        (:func:`teacher_service.teachers.register_teacher`), so that registering a new
+        teacher never changes the seeds of the others."""
+        slots = REGISTRATIONS[self.algorithm].seed_slots
+        return slots[1] if self.fine_tune or self.mismatched else slots[0]
 
 
-_PAPER_ORDER: tuple[Condition, ...] = (
-    *(Condition(name, ft) for name in reversed(SECOND_RUNS) for ft in (False, True)),
-    Condition(FIRST_RUN),
-    *(Condition(name) for name in ("oracle", "random")),
+def conditions_of(name: str) -> tuple[Condition, ...]:
+    """Every condition teacher ``name`` makes: fine-tuned second runs, the mismatched
+    control of a classroom teacher."""
+    role = role_of(name)
+    if role == roles.SECOND_RUN:
+        return (Condition(name), Condition(name, fine_tune=True))
+    if role == roles.CLASSROOM:
+        return (Condition(name), Condition(name, mismatched=True))
+    return (Condition(name),)
+
+
+SEED_ORDER: tuple[Condition, ...] = tuple(
+    sorted((c for name in TEACHER_NAMES for c in conditions_of(name)), key=lambda c: c.seed_slot)
 )
-CLASSROOM_CONDITIONS: tuple[Condition, ...] = (
-    Condition("classroom-again"),
-    Condition("classroom-again", mismatched=True),
+"""Every condition by seed slot: AGAIN-R down to Random (the paper's Table 1), then
+classroom teaching, then whatever is registered later."""
+CLASSROOM_CONDITIONS: tuple[Condition, ...] = tuple(c for c in SEED_ORDER if c.is_classroom)
+CONDITION_ORDER: tuple[Condition, ...] = (
+    *CLASSROOM_CONDITIONS,
+    *(c for c in SEED_ORDER if not c.is_classroom),
 )
-CONDITION_ORDER: tuple[Condition, ...] = (*CLASSROOM_CONDITIONS, *_PAPER_ORDER)
 """Table 1's order: classroom teaching, then the paper's (AGAIN-R first, baselines last)."""
-SEED_ORDER: tuple[Condition, ...] = (*_PAPER_ORDER, *CLASSROOM_CONDITIONS)
-"""Condition i owns child 1 + i of its seed's seed sequence; new conditions are appended,
-so that adding one never changes the seeds of the others."""
 
 
 def parse_condition(text: str) -> Condition:
@@ -124,13 +144,13 @@ def parse_condition(text: str) -> Condition:
     mismatched = False
     if not match and name.endswith(f" {MISMATCHED}"):
         name, mismatched = name.removesuffix(MISMATCHED).strip(), True
-    if name not in TEACHER_NAMES:
-        raise ValueError(f"unknown condition {text!r}: the teachers are {', '.join(TEACHER_NAMES)}")
+    if name not in REGISTRATIONS:
+        raise ValueError(f"unknown condition {text!r}: the teachers are {', '.join(REGISTRATIONS)}")
     if mismatched and not needs_classroom(name):
         raise ValueError(f"condition {text!r}: only classroom teachers have a mismatched control")
     if mismatched:
         return Condition(name, mismatched=True)
-    if fine_tune and name not in SECOND_RUNS:
+    if fine_tune and role_of(name) != roles.SECOND_RUN:
         raise ValueError(
             f"condition {text!r}: only second runs ({', '.join(SECOND_RUNS)}) can fine-tune"
         )
@@ -233,7 +253,7 @@ class ExperimentSpec:
         if self.max_restarts < 0:
             raise ValueError(f"max_restarts must be >= 0, got {self.max_restarts}")
         for name, overrides in self.teacher_hyperparameters.items():
-            if name not in TEACHER_NAMES:
+            if name not in REGISTRATIONS:
                 raise ValueError(f"[teacher_hyperparameters.{name}]: no such teacher")
             known = teacher_hyperparameters(name)
             unknown = sorted(set(overrides) - set(known))

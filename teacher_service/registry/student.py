@@ -38,7 +38,6 @@ from teacher_service.teachers import (
     teacher_hyperparameters,
 )
 from teacher_service.teachers.classroom import StoredPrior
-from teacher_service.teachers.classroom_again import ClassroomAGAINTeacher
 from teacher_service.teachers.gmm_fit import Fitter
 from teacher_service.teachers.prior import Prior
 
@@ -179,7 +178,7 @@ class Student:
         the learner). A classroom-again teacher's pre-test makes it choose its elder
         (``receive_pretest``, which raises ValueError changing nothing)."""
         restart = False
-        if assessment.kind == PRETEST and isinstance(self.teacher, ClassroomAGAINTeacher):
+        if assessment.kind == PRETEST and self.teacher.takes_pretest:
             restart = self.teacher.receive_pretest(assessment.returns).restart_student
         self.assessments[assessment.kind] = assessment
         self._logged()

@@ -63,10 +63,26 @@ class CurriculumState:
     """Teacher-specific numbers (e.g. IN-R's window mean and current threshold)."""
 
 
+@dataclass(frozen=True)
+class PretestAnswer:
+    """What a teacher that takes a pre-test (:attr:`Teacher.takes_pretest`) answers."""
+
+    restart_student: bool
+    """The trainer should re-initialise the learner."""
+
+
 class Teacher(ABC):
     """Base class: validation, normalisation, RNG and the state-dict protocol."""
 
     name: ClassVar[str]
+    takes_pretest: ClassVar[bool] = False
+    """A teacher that chooses from a pre-test (classroom teaching): the service hands it a
+    student's PRETEST returns through :meth:`receive_pretest`. Hooks are the class's, so
+    that the service asks the teacher rather than its type."""
+
+    def receive_pretest(self, profile: object) -> PretestAnswer:
+        """Take a pre-test's returns (only where :attr:`takes_pretest`)."""
+        raise ValueError(f"teacher {self.name!r} takes no pre-test")
 
     def __init__(
         self,

@@ -48,7 +48,7 @@ import numpy as np
 
 from teacher_service.teachers.again import _MAX_PENDING, AGAINRewardTeacher
 from teacher_service.teachers.alp_gmm import ALPGMMTeacher
-from teacher_service.teachers.base import CurriculumState, Teacher, gaussian_views
+from teacher_service.teachers.base import CurriculumState, PretestAnswer, Teacher, gaussian_views
 from teacher_service.teachers.classroom import (
     Elder,
     Selection,
@@ -71,12 +71,11 @@ REFRESH_WINDOW = 100
 
 
 @dataclass(frozen=True)
-class PretestOutcome:
-    """What :meth:`ClassroomAGAINTeacher.receive_pretest` decided."""
+class PretestOutcome(PretestAnswer):
+    """What :meth:`ClassroomAGAINTeacher.receive_pretest` decided; ``restart_student`` is
+    its ``restart_after_pretest`` flag."""
 
     selection: Selection
-    restart_student: bool
-    """The ``restart_after_pretest`` flag: the trainer should re-initialise the learner."""
 
 
 class _ElderCurriculum(AGAINRewardTeacher):
@@ -228,6 +227,7 @@ class ClassroomAGAINTeacher(Teacher):
     curriculum (module docstring)."""
 
     name = "classroom-again"
+    takes_pretest = True
 
     def __init__(
         self,
@@ -371,7 +371,7 @@ class ClassroomAGAINTeacher(Teacher):
         selection, expert = self._choose(normalised)
         self.pretest, self.pretest_episode = normalised, self.episodes
         self.selection, self.expert = selection, expert
-        return PretestOutcome(selection, self.restart_after_pretest)
+        return PretestOutcome(restart_student=self.restart_after_pretest, selection=selection)
 
     def classroom_report(self) -> dict[str, Any]:
         """The classroom and the choice, for display: elders, set-aside elders with the

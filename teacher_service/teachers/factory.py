@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import inspect
 from collections.abc import Sequence
+from dataclasses import dataclass
 from typing import Any
 
 import numpy as np
@@ -20,31 +21,118 @@ from teacher_service.teachers.random_teacher import RandomTeacher
 from teacher_service.teachers.task_space import PAPER_REWARD_RANGE
 
 __all__ = [
+    "BASELINE",
     "BEFORE_REFERENCE_CHECK",
+    "CLASSROOM",
+    "FIRST_RUN",
+    "REGISTRATIONS",
+    "ROLES",
+    "SECOND_RUN",
     "TEACHERS",
     "TEACHER_NAMES",
+    "Registration",
     "make_teacher",
     "needs_classroom",
     "needs_prior",
+    "register_teacher",
+    "role_of",
     "teacher_hyperparameters",
+    "teachers_with_role",
 ]
 
-TEACHERS: dict[str, type[Teacher]] = {
-    cls.name: cls
-    for cls in (
-        RandomTeacher,
-        OracleTeacher,
-        ALPGMMTeacher,
-        INPoolTeacher,
-        INTimeTeacher,
-        INRewardTeacher,
-        AGAINPoolTeacher,
-        AGAINTimeTeacher,
-        AGAINRewardTeacher,
-        ClassroomAGAINTeacher,
-    )
-}
+BASELINE = "baseline"
+"""A single run of budget K, no prior (Random, Oracle; TeachMyAgent's set)."""
+FIRST_RUN = "first run"
+"""The AGAIN protocol's first run (Sec. 3): its GMMs up to K/2 are the prior."""
+SECOND_RUN = "second run"
+"""IN / AGAIN: K/2 steps from the first run's prior, fresh or fine-tuned (Sec. 3)."""
+CLASSROOM = "classroom"
+"""Classroom teaching: the prior is chosen among a classroom's elders (Meta-ACL)."""
+ROLES = (BASELINE, FIRST_RUN, SECOND_RUN, CLASSROOM)
+
+_VARIANTS = {BASELINE: 1, FIRST_RUN: 1, SECOND_RUN: 2, CLASSROOM: 2}
+"""How many conditions a teacher of each role makes: second runs are fresh or fine-tuned,
+classroom teachers have their mismatched control."""
+
+
+@dataclass(frozen=True)
+class Registration:
+    """What the rest of the system knows of a teacher besides its class: its role in an
+    experiment and the seeds its conditions own."""
+
+    cls: type[Teacher]
+    role: str
+    """One of :data:`ROLES`."""
+    seed_slots: tuple[int, ...]
+    """The children of every seed's ``SeedSequence`` that this teacher's conditions own,
+    for ever: (plain,) for a baseline or the first run, (fresh, fine-tune) for a second
+    run, (plain, mismatched) for a classroom teacher. A new teacher takes unused slots, so
+    registering it never moves the seeds of an existing condition (a test pins them)."""
+
+    @property
+    def name(self) -> str:
+        return self.cls.name
+
+
+REGISTRATIONS: dict[str, Registration] = {}
+"""Every teacher by name, in registration order (the order of :data:`TEACHER_NAMES`)."""
+TEACHERS: dict[str, type[Teacher]] = {}
+
+
+def register_teacher(cls: type[Teacher], role: str, seed_slots: Sequence[int]) -> Registration:
+    """Make teacher ``cls`` (its ``name``) known to the factory, the service and the
+    orchestrator: a new teacher is its module, this call and its tests."""
+    slots = tuple(int(slot) for slot in seed_slots)
+    if role not in ROLES:
+        raise ValueError(f"teacher {cls.name!r}: role {role!r} is not one of {ROLES}")
+    if cls.name in REGISTRATIONS:
+        raise ValueError(f"a teacher named {cls.name!r} is registered already")
+    if len(slots) != _VARIANTS[role]:
+        raise ValueError(
+            f"teacher {cls.name!r}: a {role} owns {_VARIANTS[role]} seed slot(s), got {slots}"
+        )
+    takes = {SECOND_RUN: "prior", CLASSROOM: "classroom"}.get(role)
+    if takes and takes not in inspect.signature(cls.__init__).parameters:
+        raise ValueError(f"teacher {cls.name!r}: a {role} teacher takes a {takes!r} argument")
+    taken = {slot: r.name for r in REGISTRATIONS.values() for slot in r.seed_slots}
+    clash = [slot for slot in slots if slot in taken or slot < 0]
+    if clash or len(set(slots)) != len(slots):
+        owners = ", ".join(f"{slot} by {taken[slot]!r}" for slot in clash if slot in taken)
+        raise ValueError(
+            f"teacher {cls.name!r}: seed slots {slots} must be distinct, >= 0 and free "
+            f"(taken: {owners or 'none'}); the next free slot is {max(taken, default=-1) + 1}"
+        )
+    registration = Registration(cls, role, slots)
+    REGISTRATIONS[cls.name] = registration
+    TEACHERS[cls.name] = cls
+    return registration
+
+
+# The slots are those of the conditions' places when they were a list (Table 1 from
+# AGAIN-R down to Random, then classroom teaching): the seeds of every run ever made.
+register_teacher(RandomTeacher, BASELINE, (14,))
+register_teacher(OracleTeacher, BASELINE, (13,))
+register_teacher(ALPGMMTeacher, FIRST_RUN, (12,))
+register_teacher(INPoolTeacher, SECOND_RUN, (10, 11))
+register_teacher(INTimeTeacher, SECOND_RUN, (8, 9))
+register_teacher(INRewardTeacher, SECOND_RUN, (6, 7))
+register_teacher(AGAINPoolTeacher, SECOND_RUN, (4, 5))
+register_teacher(AGAINTimeTeacher, SECOND_RUN, (2, 3))
+register_teacher(AGAINRewardTeacher, SECOND_RUN, (0, 1))
+register_teacher(ClassroomAGAINTeacher, CLASSROOM, (15, 16))
 TEACHER_NAMES: tuple[str, ...] = tuple(TEACHERS)
+"""The teachers registered when this module was imported (see :func:`register_teacher`)."""
+
+
+def role_of(name: str) -> str:
+    """Teacher ``name``'s role (:data:`ROLES`); ValueError naming the teachers if unknown."""
+    return _registration(name).role
+
+
+def teachers_with_role(role: str) -> tuple[str, ...]:
+    """The names of the registered teachers of ``role``, in registration order."""
+    return tuple(name for name, r in REGISTRATIONS.items() if r.role == role)
+
 
 _COMMON = ("low", "high", "seed", "reward_range", "prior", "classroom")
 
@@ -63,24 +151,28 @@ created before then ran with. The store pins them on such students (schema 2 -> 
 that they continue exactly."""
 
 
-def _teacher_class(name: str) -> type[Teacher]:
+def _registration(name: str) -> Registration:
     try:
-        return TEACHERS[name]
+        return REGISTRATIONS[name]
     except (KeyError, TypeError):
         raise ValueError(
-            f"unknown teacher {name!r}; choose one of: {', '.join(TEACHER_NAMES)}"
+            f"unknown teacher {name!r}; choose one of: {', '.join(REGISTRATIONS)}"
         ) from None
 
 
+def _teacher_class(name: str) -> type[Teacher]:
+    return _registration(name).cls
+
+
 def needs_prior(name: str) -> bool:
-    """True for IN and AGAIN teachers, which distil a first run's prior."""
-    return "prior" in inspect.signature(_teacher_class(name).__init__).parameters
+    """True for IN and AGAIN teachers (second runs), which distil a first run's prior."""
+    return role_of(name) == SECOND_RUN
 
 
 def needs_classroom(name: str) -> bool:
     """True for classroom teachers (classroom-again), which choose a prior among the
     elders of a classroom (Meta-ACL) instead of taking one prior."""
-    return "classroom" in inspect.signature(_teacher_class(name).__init__).parameters
+    return role_of(name) == CLASSROOM
 
 
 def teacher_hyperparameters(name: str) -> dict[str, Any]:

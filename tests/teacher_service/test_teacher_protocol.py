@@ -233,3 +233,14 @@ def test_introspection_predicts_refits_and_tracks_curriculum_changes(name, prior
         refits += predicted
     assert changes > 0 or name in ("random", "in-p")  # IN-P pools C: nothing moves
     assert refits > 0 or teacher.curriculum_state().fit_count == 0
+
+
+def test_only_a_teacher_that_takes_a_pretest_receives_one():
+    """The service asks the teacher (its ``takes_pretest`` hook), not its type."""
+    from teacher_service.teachers.factory import REGISTRATIONS
+
+    takers = {name for name, r in REGISTRATIONS.items() if r.cls.takes_pretest}
+    assert takers == {"classroom-again"}
+    teacher = make_teacher("alp-gmm", [0.0, 0.0], [1.0, 1.0], seed=1)
+    with pytest.raises(ValueError, match="takes no pre-test"):
+        teacher.receive_pretest([0.0] * 4)
