@@ -222,6 +222,12 @@ def register(subparsers: Any) -> None:
         help="embedded teacher server: ALP-GMM refits in this many worker processes "
         "(default 0: in the server process; see `classroom serve --refit-workers`)",
     )
+    parser.add_argument(
+        "--http",
+        metavar="HOST:PORT",
+        help="embedded teacher server: serve the live dashboard there, with the experiment's "
+        "page (a bare PORT: loopback only); its URL is printed at the start",
+    )
     parser.add_argument("--seeds", type=int, help="override: run only the first N seeds")
     parser.add_argument(
         "--dry-run", action="store_true", help="print the run graph and the estimate, run nothing"
@@ -316,6 +322,7 @@ def run(args: argparse.Namespace) -> int:
                 teacher_token=token,
                 num_cpus=args.num_cpus,
                 refit_workers=args.refit_workers,
+                http=args.http,
                 storage=uri,
                 stop=stop,
             ),

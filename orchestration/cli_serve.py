@@ -77,6 +77,18 @@ def register(subparsers: Any) -> None:
     parser.add_argument(
         "--grace", type=float, default=5.0, help="seconds running calls get on shutdown"
     )
+    parser.add_argument(
+        "--http",
+        metavar="HOST:PORT",
+        help="also serve the read-only live dashboard there (a bare PORT: loopback only; "
+        "behind --token-file and --tls-cert as the gRPC service is)",
+    )
+    parser.add_argument(
+        "--tensorboard",
+        metavar="DIR",
+        help="write each student's curriculum (scalars and the task density) to "
+        "TensorBoard event files under DIR/<classroom>/<student> at every refit",
+    )
     parser.set_defaults(handler=run)
 
 
@@ -107,6 +119,8 @@ def run(args: argparse.Namespace) -> int:
         max_workers=args.max_workers,
         open_timeout_s=args.open_timeout,
         refit_workers=args.refit_workers,
+        http=args.http,
+        tensorboard=args.tensorboard,
     )
     stop = threading.Event()
 
@@ -119,6 +133,8 @@ def run(args: argparse.Namespace) -> int:
     host = args.address.rsplit(":", 1)[0]
     scheme = "tls" if tls_cert else "plaintext"
     print(f"serving on {host}:{port} ({scheme}, db={args.db})", flush=True)
+    if server.dashboard is not None:
+        print(f"dashboard on {server.dashboard.url}", flush=True)
     while not stop.wait(0.5):
         failure = server.store_failure
         if failure is not None:

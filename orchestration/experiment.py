@@ -83,6 +83,9 @@ class RunOptions:
     interfaces (advertised as this node's IP) when joining a cluster."""
     refit_workers: int = 0
     """Embedded teacher server: processes for ALP-GMM refits (0: in the server process)."""
+    http: str | None = None
+    """Embedded teacher server: also serve the live dashboard on this ``HOST:PORT``, with
+    the experiment's page (:mod:`orchestration.dashboard_feed`)."""
     storage: str | None = None
     """The experiment's storage URI (``--storage``); overrides the spec's; ``None``: the
     spec's, and with none there, ``out`` alone."""
@@ -147,6 +150,11 @@ class _Teacher:
 
         self.server: Any = None
         address = options.teacher or spec.teacher or None
+        if address is not None and options.http is not None:
+            raise ValueError(
+                "--http serves the dashboard from the embedded teacher server; with a "
+                "teacher service of your own, start it with `classroom serve --http`"
+            )
         if address is None:
             from teacher_service.server import create_server
 
@@ -158,6 +166,7 @@ class _Teacher:
                 db=str(ExperimentFolder(options.out).teacher_db),
                 token=options.teacher_token,
                 refit_workers=options.refit_workers,
+                http=options.http,
             )
             self.server.start()
             advertised = host
@@ -376,6 +385,12 @@ def run_experiment(spec: ExperimentSpec, options: RunOptions) -> ExperimentOutco
         started_ray = True
     teacher = _Teacher(spec, options)
     try:
+        dashboard = teacher.server.dashboard if teacher.server is not None else None
+        if dashboard is not None:
+            from orchestration.dashboard_feed import ExperimentFeed
+
+            dashboard.set_experiment(ExperimentFeed(spec, graph, _experiment_folder(spec, options)))
+            progress.event(f"dashboard on {dashboard.url}")
         _ensure_classroom(teacher, spec)
         return _drive(spec, graph, options, teacher, progress)
     finally:

@@ -83,6 +83,11 @@ class TeacherServer:
         self._stopped = False
         self._preload: asyncio.Task[int] | None = None
         self._health_update: asyncio.Future[None] | None = None
+        self.dashboard: Any = None
+        """The live web dashboard (``http=`` of :func:`create_server`), or None."""
+        self.tensorboard: Any = None
+        """The TensorBoard writer of the curricula (``tensorboard=``), or None."""
+
 
     def start(self) -> None:
         # A store that cannot commit makes every call fail: say so to health checks too.
@@ -90,6 +95,8 @@ class TeacherServer:
         self._loop.call(self.grpc_server.start())
         self._loop.call(self._set_health(health_pb2.HealthCheckResponse.SERVING))
         self._loop.call(self._start_preload())
+        if self.tensorboard is not None:
+            self._loop.call(self.tensorboard.start())
 
     async def _start_preload(self) -> None:
         # Students of a reopened database not used yet load in the background.
@@ -116,6 +123,13 @@ class TeacherServer:
     async def _end_idle_streams(self) -> None:
         self._servicer.end_idle_streams()
 
+    async def _close_views(self) -> None:
+        # Before the registry closes: the pages' streams end, the last curricula are written.
+        if self.dashboard is not None:
+            await self.dashboard.close()
+        if self.tensorboard is not None:
+            await self.tensorboard.close()
+
     async def _close_registry(self) -> None:
         if self._preload is not None:
             self._preload.cancel()
@@ -130,6 +144,7 @@ class TeacherServer:
         self._stopping.set()  # streams end at their next message or poll
         self._loop.call(self._end_idle_streams())
         self._loop.call(self.grpc_server.stop(grace))
+        self._loop.call(self._close_views())
         self._loop.call(self._close_registry())
         self._loop.close()
 
@@ -148,6 +163,8 @@ def create_server(
     open_timeout_s: float | None = DEFAULT_OPEN_TIMEOUT_S,
     max_message_bytes: int = DEFAULT_MAX_MESSAGE_BYTES,
     refit_workers: int = 0,
+    http: str | None = None,
+    tensorboard: str | None = None,
 ) -> tuple[TeacherServer, int]:
     """Build the service on ``address`` (port 0 picks a free one); returns it and its port.
 
@@ -160,7 +177,11 @@ def create_server(
     want of a slot). A RunEpisodes call that has not sent its ``open`` within
     ``open_timeout_s`` seconds (None: no limit) ends with DEADLINE_EXCEEDED. With
     ``refit_workers`` > 0, ALP-GMM refits run in that many worker processes
-    (:mod:`teacher_service.offload`) instead of holding the server's GIL.
+    (:mod:`teacher_service.offload`) instead of holding the server's GIL. ``http``
+    (``HOST:PORT``, or a port on loopback) also serves the read-only web dashboard
+    (:mod:`teacher_service.dashboard`) on the same loop, behind the same ``token``, at
+    ``server.dashboard.url``; ``tensorboard`` (a folder) writes every student's curriculum
+    there at each refit (:mod:`teacher_service.dashboard.tensorboard`).
     """
     if max_workers < 1:
         raise ValueError(f"max_workers must be at least 1, not {max_workers}")
@@ -188,7 +209,36 @@ def create_server(
         _release(loop, registry)
         raise ValueError(f"cannot listen on {address!r} (address in use or invalid)")
     server = TeacherServer(loop, grpc_server, registry, health_servicer, stopping, servicer)
+    if http is not None or tensorboard is not None:
+        _add_views(server, loop, http, tensorboard, token, tls_cert, tls_key)
     return server, port
+
+
+def _add_views(
+    server: TeacherServer,
+    loop: LoopThread,
+    http: str | None,
+    tensorboard: str | None,
+    token: str | None,
+    tls_cert: bytes | None,
+    tls_key: bytes | None,
+) -> None:
+    """The dashboard and the TensorBoard writer, on the server's loop."""
+    from teacher_service.dashboard import start_dashboard
+    from teacher_service.dashboard.tensorboard import TensorBoardWriter
+
+    tls = (tls_cert, tls_key) if tls_cert is not None and tls_key is not None else None
+    try:
+        if http is not None:
+            server.dashboard = loop.call(start_dashboard(server.registry, http, token, tls))
+        if tensorboard is not None:
+            server.tensorboard = TensorBoardWriter(server.registry, tensorboard)
+    except BaseException:
+        if server.dashboard is not None:
+            loop.call(server.dashboard.close())
+        loop.call(server.grpc_server.stop(None))
+        _release(loop, server.registry)
+        raise
 
 
 def _release(loop: LoopThread, registry: Registry) -> None:

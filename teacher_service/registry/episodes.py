@@ -126,6 +126,8 @@ class Episodes:
         if changed:
             kept = self.limits.recent_kept
             student.watchers.notify(lambda limit: student.view(limit, kept))
+        if student.watchers.listening:  # a dashboard page shows this student
+            student.watchers.reported()
         return ReportAck(False, student.teacher.episodes, changed, nxt), ops
 
     async def _off_loop(self, function: Callable[..., T], *args: Any) -> T:
