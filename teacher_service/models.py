@@ -234,10 +234,10 @@ class PoolMember:
     episodes: int
     """Episodes it had run when it joined."""
     elder: dict[str, Any]
-    """In the service, ``Elder.to_dict()``: its prior, pre-test (with its episode) and
-    final profiles. From ``GetPool`` (a client's copy), the same without ``"prior"``:
-    the wire sends only the prior's size (:attr:`prior_gmms`), so that nothing here
-    reads like a curriculum that is not there."""
+    """Its ``name``, ``pretest`` profile (with its ``pretest_episode``) and ``final``
+    profile: in the service read-only arrays, from ``GetPool`` (a client's copy) lists.
+    No ``"prior"``: the pool keeps it with the elder and shows its size
+    (:attr:`prior_gmms`), so that nothing here reads like a curriculum that is not there."""
     pretest_score: float
     """Sum of its normalised pre-test profile (returns mapped to [0, 1], clipped)."""
     final_score: float

@@ -1,6 +1,6 @@
 """Durability of the teacher service: one SQLite file, an event log and snapshots.
 
-What is stored (schema version 4):
+What is stored (schema version 5):
 
 - ``classrooms``: id and spec (JSON: names, low, high, reward_range).
 - ``students``: a never-reused integer key, ids, the teacher spec and the prior it was
@@ -20,6 +20,11 @@ What is stored (schema version 4):
 - ``pool``: each classroom's elders (classroom teaching), in the order they joined, each
   frozen as it was then (``Elder.to_dict()`` as JSON), written in the same transaction as
   the assessment event (or the request) that made it join.
+- ``pool_versions``: the pools classroom-again students froze, each stored once as the
+  positions of its elders in ``pool`` (int64s, in the student's order), written with the
+  first student that froze it. Such a student's ``prior`` is a reference (the version
+  and its kinds), so a student adds a few bytes, not a copy of the pool, and a restart
+  reads each pool version once, however many students froze it (issue 26).
 
 Writes are *group-committed* by the store's one writer thread: :meth:`Store.submit`
 queues a write (a list of operations that must commit together) and hands back a
@@ -46,7 +51,7 @@ import os
 import queue
 import sqlite3
 import threading
-from collections.abc import Sequence
+from collections.abc import Callable, Sequence
 from concurrent.futures import Future
 from dataclasses import dataclass
 from typing import Any
@@ -54,7 +59,14 @@ from typing import Any
 import numpy as np
 
 from teacher_service.errors import StoreError
-from teacher_service.teachers.classroom import StoredPrior, stored_prior_from_dict
+from teacher_service.teachers.classroom import (
+    POOL_FORMAT,
+    Elder,
+    FrozenPool,
+    StoredPrior,
+    pool_reference_from_dict,
+    stored_prior_from_dict,
+)
 from teacher_service.threads import name_os_thread
 from teacher_service.wal_checkpointer import CHECKPOINT_EVERY_S, WalCheckpointer
 
@@ -67,15 +79,18 @@ __all__ = [
     "SYNC_MODES",
     "DatabaseInUseError",
     "EventRow",
+    "PoolVersionResolver",
     "Store",
     "StudentRow",
 ]
 
-SCHEMA_VERSION = 4
+SCHEMA_VERSION = 5
 """1: the first layout; 2: adds ``events.request_id`` and the students' ``gmm_backend``;
 3: pins on older students the teacher defaults they ran with before the reference check;
 4: adds the ``pool`` table and assessment events (a server reading version 3 would
-skip those events, so it must refuse the file)
+skip those events, so it must refuse the file); 5: adds ``pool_versions``, and
+classroom-again students refer to one instead of each storing its copy of the pool
+(a server reading version 4 could not read those references)
 (an older file is migrated in place when opened, one version at a time)."""
 ISSUE = 0
 REPORT = 1
@@ -127,9 +142,19 @@ CREATE TABLE IF NOT EXISTS pool (
     PRIMARY KEY (classroom_id, position),
     UNIQUE (classroom_id, student_id)
 );
+CREATE TABLE IF NOT EXISTS pool_versions (
+    classroom_id TEXT NOT NULL,
+    version INTEGER NOT NULL,
+    positions BLOB NOT NULL,
+    PRIMARY KEY (classroom_id, version)
+);
 """
 
 Op = tuple[str, Sequence[Any]]
+
+PoolVersionResolver = Callable[[str, int, tuple[str, ...]], FrozenPool]
+"""(classroom id, pool version, kinds) -> the frozen pool a student row refers to, or a
+``ValueError`` saying why it cannot be had (:meth:`Store.students`)."""
 
 _INSERT_EVENT = "INSERT INTO events VALUES (?, ?, ?, ?, ?, ?, ?, ?)"
 """Every event row (issue or report) is written by this one statement, so that the
@@ -279,12 +304,14 @@ class Store:
             self._conn.execute(
                 "INSERT INTO meta VALUES ('schema_version', ?)", (str(SCHEMA_VERSION),)
             )
-        elif int(row[0]) in (1, 2, 3):
+        elif int(row[0]) in (1, 2, 3, 4):
             if int(row[0]) == 1:
                 self._migrate_from_1()
             if int(row[0]) <= 2:
                 self._migrate_from_2()
             # 3 -> 4: the pool table was created above; nothing older refers to it.
+            if int(row[0]) == 4:
+                self._migrate_from_4()
             self._conn.execute(
                 f"UPDATE meta SET value = '{SCHEMA_VERSION}' WHERE key = 'schema_version'"
             )
@@ -349,6 +376,49 @@ class Store:
                         (json.dumps(spec), key),
                     )
             conn.execute("UPDATE meta SET value = '3' WHERE key = 'schema_version'")
+            conn.execute("COMMIT")
+        except BaseException:
+            conn.execute("ROLLBACK")
+            raise
+
+    def _migrate_from_4(self) -> None:
+        """Schema 4 -> 5, in one transaction: each classroom-again student's own copy of
+        its pool becomes a reference to a pool version (``pool_versions``), one per
+        distinct list of elders (issue 26).
+
+        Exactness first: a copy is replaced only if each of its elders is, character for
+        character, the JSON of a readable row of its classroom's pool with the same name
+        (what the service always froze: the pool's rows as read back). A copy that differs
+        anywhere, or that cannot be read, is left inline as it is (schema 5 still reads
+        it), so every student keeps exactly the elders it was added with."""
+        conn = self._conn
+        conn.execute("BEGIN IMMEDIATE")
+        try:
+            rows: dict[str, dict[str, tuple[int, str]]] = {}
+            for cid, position, sid, text in conn.execute(
+                "SELECT classroom_id, position, student_id, elder FROM pool"
+            ):
+                if _readable_elder(text):
+                    rows.setdefault(cid, {})[sid] = (int(position), text)
+            versions: dict[tuple[str, tuple[int, ...]], int] = {}
+            students = conn.execute(
+                "SELECT student_key, classroom_id, prior FROM students WHERE prior IS NOT NULL"
+            ).fetchall()
+            for key, cid, prior in students:
+                positions_kinds = _positions_of_copy(prior, rows.get(cid, {}))
+                if positions_kinds is None:
+                    continue
+                positions, kinds = positions_kinds
+                version = versions.get((cid, positions))
+                if version is None:
+                    version = versions[cid, positions] = 1 + sum(c == cid for c, _ in versions)
+                    conn.execute(*Store.op_put_pool_version(cid, version, positions))
+                reference = FrozenPool(kinds, (), version).to_dict()
+                conn.execute(
+                    "UPDATE students SET prior = ? WHERE student_key = ?",
+                    (json.dumps(reference), key),
+                )
+            conn.execute("UPDATE meta SET value = '5' WHERE key = 'schema_version'")
             conn.execute("COMMIT")
         except BaseException:
             conn.execute("ROLLBACK")
@@ -494,6 +564,7 @@ class Store:
             (f"DELETE FROM snapshots WHERE student_key IN ({keys})", (classroom_id,)),
             ("DELETE FROM students WHERE classroom_id = ?", (classroom_id,)),
             ("DELETE FROM pool WHERE classroom_id = ?", (classroom_id,)),
+            ("DELETE FROM pool_versions WHERE classroom_id = ?", (classroom_id,)),
             ("DELETE FROM classrooms WHERE classroom_id = ?", (classroom_id,)),
         ]
 
@@ -547,10 +618,18 @@ class Store:
     def op_join_pool(
         classroom_id: str, position: int, student_id: str, kind: str, episodes: int, elder: Any
     ) -> Op:
+        """A pool row; ``elder`` is ``Elder.to_dict()`` or its JSON text already."""
+        text = elder if isinstance(elder, str) else json.dumps(elder)
         return (
             "INSERT INTO pool VALUES (?, ?, ?, ?, ?, ?)",
-            (classroom_id, position, student_id, kind, episodes, json.dumps(elder)),
+            (classroom_id, position, student_id, kind, episodes, text),
         )
+
+    @staticmethod
+    def op_put_pool_version(classroom_id: str, version: int, positions: Sequence[int]) -> Op:
+        """A pool version: the positions in ``pool`` of its elders, in order."""
+        blob = np.asarray(positions, dtype="<i8").tobytes()
+        return ("INSERT INTO pool_versions VALUES (?, ?, ?)", (classroom_id, version, blob))
 
     @staticmethod
     def op_snapshot(key: int, seq: int, state: bytes) -> Op:
@@ -568,11 +647,18 @@ class Store:
         rows = self._read_conn.execute("SELECT classroom_id, spec FROM classrooms ORDER BY 1")
         return [(cid, json.loads(spec)) for cid, spec in rows]
 
-    def students(self) -> list[StudentRow]:
+    def students(self, pool_version: PoolVersionResolver | None = None) -> list[StudentRow]:
+        """Every student row, by key. A classroom-again student's prior stored as a
+        reference to a pool version is resolved with ``pool_version`` (the registry's
+        pools, which read each version once); without it, or where it fails, the row is
+        returned ``damaged`` with the reason."""
         rows = self._read_conn.execute(
             "SELECT student_key, classroom_id, student_id, spec, prior FROM students ORDER BY 1"
         )
-        return [_student_row(*row) for row in rows]
+        return [
+            _student_row(key, cid, sid, spec, prior, pool_version)
+            for key, cid, sid, spec, prior in rows
+        ]
 
     def snapshot(self, key: int) -> tuple[int, bytes] | None:
         row = self._read_conn.execute(
@@ -633,6 +719,20 @@ class Store:
             result.append((str(cid), int(position), str(sid), str(kind), int(episodes), value))
         return result
 
+    def pool_versions(self) -> list[tuple[str, int, tuple[int, ...] | None]]:
+        """Every pool version (classroom id, version, positions of its elders in order),
+        by classroom then version; positions that cannot be read are None."""
+        rows = self._read_conn.execute(
+            "SELECT classroom_id, version, positions FROM pool_versions ORDER BY 1, 2"
+        ).fetchall()
+        result = []
+        for cid, version, blob in rows:
+            positions = None
+            if isinstance(blob, bytes) and len(blob) % 8 == 0:
+                positions = tuple(np.frombuffer(blob, dtype="<i8").tolist())
+            result.append((str(cid), int(version), positions))
+        return result
+
     def integrity_check(self) -> str:
         return str(self._conn.execute("PRAGMA integrity_check").fetchone()[0])
 
@@ -646,7 +746,50 @@ def _readable_spec(spec_json: Any) -> dict[str, Any] | None:
     return spec if isinstance(spec, dict) and isinstance(spec.get("algorithm"), str) else None
 
 
-def _student_row(key: int, cid: str, sid: str, spec: Any, prior: Any) -> StudentRow:
+def _readable_elder(text: Any) -> bool:
+    """Whether a pool row's elder parses (as the registry's pools would read it)."""
+    try:
+        Elder.from_dict(json.loads(text))
+    except (TypeError, ValueError, KeyError, OverflowError):
+        return False
+    return True
+
+
+def _positions_of_copy(
+    prior: Any, rows: dict[str, tuple[int, str]]
+) -> tuple[tuple[int, ...], tuple[str, ...]] | None:
+    """(positions in the pool, kinds) of a schema-4 classroom-again student's own copy of
+    its pool, if every elder of it is the JSON of the readable pool row of its name; None
+    for any other prior, or a copy that differs (it is then kept inline)."""
+    try:
+        data = json.loads(prior)
+    except (TypeError, ValueError):
+        return None
+    if not isinstance(data, dict) or data.get("format") != POOL_FORMAT:
+        return None
+    kinds, elders = data.get("kinds"), data.get("elders")
+    if not isinstance(kinds, list) or not all(isinstance(k, str) for k in kinds):
+        return None
+    if not isinstance(elders, list) or not elders:
+        return None
+    positions = []
+    for elder in elders:
+        name = elder.get("name") if isinstance(elder, dict) else None
+        row = rows.get(name) if isinstance(name, str) else None
+        if row is None or json.dumps(elder) != row[1]:
+            return None
+        positions.append(row[0])
+    return tuple(positions), tuple(kinds)
+
+
+def _student_row(
+    key: int,
+    cid: str,
+    sid: str,
+    spec: Any,
+    prior: Any,
+    pool_version: PoolVersionResolver | None = None,
+) -> StudentRow:
     """A stored student's row; one that cannot be decoded is returned ``damaged``."""
     try:
         spec_value = json.loads(spec)
@@ -657,7 +800,16 @@ def _student_row(key: int, cid: str, sid: str, spec: Any, prior: Any) -> Student
             key, cid, sid, {}, None, f"its stored teacher spec is unreadable: {error}"
         )
     try:
-        prior_value = None if prior is None else stored_prior_from_dict(json.loads(prior))
+        prior_value: StoredPrior | None = None
+        if prior is not None:
+            data = json.loads(prior)
+            reference = pool_reference_from_dict(data)
+            if reference is None:
+                prior_value = stored_prior_from_dict(data)
+            elif pool_version is None:
+                raise ValueError("it refers to a pool version, and no pool was given to read")
+            else:
+                prior_value = pool_version(cid, *reference)
     except (TypeError, ValueError) as error:
         return StudentRow(
             key, cid, sid, spec_value, None, f"its stored prior is unreadable: {error}"

@@ -9,6 +9,12 @@ the same write (as after a refit); a final assessment that makes the student joi
 pool writes its pool row in the same write too.
 
 Every check comes before anything changes: a refused assessment stores nothing.
+
+Applying it runs off the event loop, in the registry's blocking executor, the student's
+turn held (as a refit does): a pre-test makes a classroom-again teacher compare it with
+every elder of its pool, and a final assessment that joins the pool serialises the
+elder; with 10**6 returns that took seconds on the loop, and every other request waited
+(issue 26). Only the pool's bookkeeping (the new member's position) is done on the loop.
 """
 
 from __future__ import annotations
@@ -23,7 +29,7 @@ from teacher_service.models import (
     PoolMember,
 )
 from teacher_service.registry.episodes import Episodes
-from teacher_service.registry.pool import Pools, choice_of, elder_of
+from teacher_service.registry.pool import Pools, choice_of, elder_of, freeze_elder
 from teacher_service.registry.student import Student
 from teacher_service.store import Op, Store
 from teacher_service.teachers import encode_state
@@ -119,7 +125,8 @@ class Assessments:
         self, student: Student, assessment: Assessment
     ) -> tuple[AssessmentAck, list[Op]]:
         """(Turn held.) Record the assessment; the ack and the events to log."""
-        changed, restart, op = student.take_assessment(assessment)
+        off_loop = self.episodes._off_loop
+        changed, restart, op = await off_loop(student.take_assessment, assessment)
         ops = [op]
         joined, refusal = False, ""
         plan = student.plan
@@ -129,7 +136,8 @@ class Assessments:
             except FailedPreconditionError as error:
                 refusal = str(error)
             else:
-                ops.append(self.pools.join(student, elder)[1])
+                frozen = await off_loop(freeze_elder, elder, student.classroom.reward_range)
+                ops.append(self.pools.join(student, frozen)[1])
                 joined = True
         if changed:
             state = student.snapshot_state()
@@ -163,7 +171,11 @@ class Assessments:
                     f"student {student.student_id!r} is already in the pool of classroom "
                     f"{student.classroom.classroom_id!r}"
                 )
-            member, op = self.pools.join(student, elder_of(student))
+            elder = elder_of(student)
+            frozen = await self.episodes._off_loop(
+                freeze_elder, elder, student.classroom.reward_range
+            )
+            member, op = self.pools.join(student, frozen)
             write = self.episodes._queue(student, [op])
         await self.episodes.durability.committed(write)
         return member

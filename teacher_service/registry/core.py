@@ -9,8 +9,9 @@ and nothing else touches the registry, so no thread locks are needed. A student'
 requests take its turn (FIFO); changes to the set of classrooms and students take the
 catalogue's turn, which the episode path never needs. Only blocking work leaves the
 loop: student restores (:class:`.Loader`'s thread), refits and snapshot encoding (the
-``blocking`` thread pool, and the refit processes behind it), and the commits (the
-store's writer thread).
+``blocking`` thread pool, and the refit processes behind it), building a
+classroom-again student's teacher over its pool, the heavy part of an assessment (the
+same pool), and the commits (the store's writer thread).
 """
 
 from __future__ import annotations
@@ -42,12 +43,13 @@ from teacher_service.models import (
     TeacherSpec,
 )
 from teacher_service.offload import RefitPool
+from teacher_service.registry import collector
 from teacher_service.registry.assessments import Assessments, plan_with_tasks
 from teacher_service.registry.durability import Durability
 from teacher_service.registry.episodes import Episodes
 from teacher_service.registry.limits import Limits
 from teacher_service.registry.loading import Loader, restore
-from teacher_service.registry.pool import Pools
+from teacher_service.registry.pool import Pools, PoolSelection
 from teacher_service.registry.student import Student, new_teacher
 from teacher_service.registry.validation import (
     check_id,
@@ -57,7 +59,7 @@ from teacher_service.registry.validation import (
 )
 from teacher_service.store import Store, StudentRow
 from teacher_service.teachers import needs_classroom, needs_prior, teacher_hyperparameters
-from teacher_service.teachers.classroom import StoredPrior
+from teacher_service.teachers.classroom import FrozenPool, StoredPrior
 from teacher_service.teachers.prior import Prior
 from teacher_service.threads import name_os_thread
 
@@ -126,10 +128,16 @@ class Registry:
             )
             self._students[classroom_id] = {}
         ranges = {cid: spec.reward_range for cid, spec in self._classrooms.items()}
-        self.pools = Pools(store.pool(), ranges)
+        # Each pool row and each pool version is read once here, however many students
+        # froze it; their rows refer to a version (issue 26).
+        self.pools = Pools(store.pool(), ranges, store.pool_versions())
         self.assessments = Assessments(self.episodes, self.pools)
         self._next_key = store.next_student_key()
-        self.loader = Loader(store, store.students(), self._restore, self._install)
+        rows = store.students(self.pools.frozen)
+        self.loader = Loader(store, rows, self._restore, self._install)
+        self._gc_frozen = collector.freeze_loaded(self.pools.size())
+        """A large pool's objects are kept out of full garbage collections (they held
+        the loop 0.35 s for 10,000 elders; :mod:`.collector`)."""
 
     # -- loading ---------------------------------------------------------------------
 
@@ -213,12 +221,14 @@ class Registry:
             students = self._students.pop(classroom_id)
             del self._classrooms[classroom_id]
             self.loader.forget_classroom(classroom_id)
-            self.pools.forget(classroom_id)
             for student in students.values():
                 # In its turn: a report being applied now logs its events before these.
                 async with student.turn:
                     student.deleted = True
                     student.watchers.close()
+            # After the turns: a join whose elder was being frozen off the loop has
+            # finished (in its turn), and no student of this classroom can join again.
+            self.pools.forget(classroom_id)
             write = self.durability.queue(Store.ops_delete_classroom(classroom_id))
             await self.durability.committed(write)
 
@@ -268,12 +278,14 @@ class Registry:
                 "the classroom (from_student) or upload one"
             )
         plan = assessments
+        selection: PoolSelection | None = None
         if needs_classroom(spec.algorithm):
             kinds = () if from_pool is None else tuple(from_pool)
             grid, pretrain = self._classroom_pretest(spec)
             # The pool first: a plan copied from the elders' but no hyperparameters is the
             # likely mistake, and the pool's refusal names the elders' values to set.
-            stored_prior = self.pools.frozen_for(classroom_id, kinds, grid, pretrain, classroom.dim)
+            selection = self.pools.select(classroom_id, kinds, grid, pretrain, classroom.dim)
+            stored_prior = FrozenPool(selection.kinds, selection.elders)
             plan = self._classroom_plan(grid, pretrain, assessments)
             names = ",".join(sorted(set(kinds)))
             origin = f"classroom:{names}" if names else "classroom"
@@ -284,14 +296,21 @@ class Registry:
             )
         if plan is not None:
             checked_plan(plan, classroom)
-        teacher = new_teacher(classroom, spec, stored_prior, self._fitter)
+        if selection is None:
+            teacher = new_teacher(classroom, spec, stored_prior, self._fitter)
+        else:
+            # It reads every elder it froze (checks, admission, fingerprint): 50 s for
+            # 10,000 elders once, on the loop (issue 26); now milliseconds, and off it.
+            teacher = await asyncio.get_running_loop().run_in_executor(
+                self._blocking, new_teacher, classroom, spec, stored_prior, self._fitter
+            )
         if plan is not None and plan.join_pool:
             try:
                 teacher.export_prior()
             except ValueError as error:
                 raise ValueError(f"join_pool: {error}") from None
         async with self._catalogue:
-            if classroom_id not in self._students:
+            if self._classrooms.get(classroom_id) is not classroom:  # or deleted, and new
                 raise NotFoundError(f"classroom {classroom_id!r} was deleted")
             if (
                 student_id in self._students[classroom_id]
@@ -312,8 +331,23 @@ class Registry:
                 "prior_origin": origin,
                 **({} if plan is None else {"assessments": plan.to_stored()}),
             }
+            ops = []
+            version = None
+            if selection is not None:
+                # Students that froze the same elders share one stored version.
+                version = self.pools.version_of(classroom_id, selection.positions)
+                if version is None:
+                    number = self.pools.next_version(classroom_id)
+                    ops.append(Store.op_put_pool_version(classroom_id, number, selection.positions))
+                    stored_prior = FrozenPool(selection.kinds, selection.elders, number)
+                else:
+                    stored_prior = self.pools.frozen(classroom_id, version, selection.kinds)
             row = StudentRow(key, classroom_id, student_id, stored, stored_prior)
-            await self.durability.committed(self.durability.queue(Store.ops_put_student(row)))
+            ops.extend(Store.ops_put_student(row))
+            await self.durability.committed(self.durability.queue(ops))
+            if selection is not None and version is None:
+                assert isinstance(stored_prior, FrozenPool) and stored_prior.version is not None
+                self.pools.remember(classroom_id, stored_prior.version, selection)
             self._next_key += 1
             student = Student(
                 key,
@@ -499,6 +533,8 @@ class Registry:
         await loop.run_in_executor(None, self.store.close)
         if self.refit_pool is not None:
             await loop.run_in_executor(None, self.refit_pool.close)
+        collector.unfreeze(self._gc_frozen)
+        self._gc_frozen = False
 
     # -- lookups ---------------------------------------------------------------------------
 

@@ -9,20 +9,27 @@ final assessment arrives (if its plan says ``join_pool``) or when it is marked
 
 A classroom-again student takes the pool as it is when it is added (restricted to some
 kinds, and to elders whose pre-test was taken as its own will be: on its ``pretest_grid``
-after its ``pretrain_episodes``), and keeps that copy for its life: its teacher's state
-is tied to its classroom (a fingerprint), so a restart must rebuild it with the very
-same elders. The copy is stored as the student's prior (a
-:class:`~teacher_service.teachers.classroom.FrozenPool`).
+after its ``pretrain_episodes``), and keeps that selection for its life: its teacher's
+state is tied to its classroom (a fingerprint), so a restart must rebuild it with the
+very same elders. A selection is a *pool version*: the positions of its elders, stored
+once (``pool_versions``) with the first student that froze it; the student's prior (a
+:class:`~teacher_service.teachers.classroom.FrozenPool`) refers to it by number, and
+every student of one version shares its elders, in memory too. Each elder is parsed once
+(when read from the store, or when it joined), and what students ask of it (its
+normalised profiles, its admission) is computed once on it (issue 26: a pool of 10,000
+elders made each AddStudent take 50 s and store 31.8 MB).
 
-On the registry's event loop only.
+On the registry's event loop only, but for :func:`freeze_elder`, the blocking part of a
+join, which the caller runs off it.
 """
 
 from __future__ import annotations
 
+import json
 import logging
 from collections import Counter
 from collections.abc import Sequence
-from dataclasses import replace
+from dataclasses import dataclass, replace
 from typing import TYPE_CHECKING, Any
 
 from teacher_service.errors import FailedPreconditionError
@@ -35,7 +42,16 @@ from teacher_service.teachers.task_space import RewardRange
 if TYPE_CHECKING:
     from teacher_service.registry.student import Student
 
-__all__ = ["Pools", "choice_of", "classroom_of", "elder_of", "pretest_grid_of"]
+__all__ = [
+    "FrozenElder",
+    "PoolSelection",
+    "Pools",
+    "choice_of",
+    "classroom_of",
+    "elder_of",
+    "freeze_elder",
+    "pretest_grid_of",
+]
 
 log = logging.getLogger("teacher_service")
 
@@ -48,18 +64,81 @@ def classroom_of(prior: StoredPrior | None) -> list[Elder] | None:
 def _member(
     student_id: str, kind: str, position: int, episodes: int, elder: Elder, scale: Any
 ) -> PoolMember:
-    """The pool's record of ``elder``: its stored form and its profiles' scores."""
-    reward_range = RewardRange.from_pair(scale)
+    """The pool's record of ``elder``: its profiles (read-only views of the elder's own
+    arrays) and their scores; its prior stays with the elder (``prior_gmms`` is its size),
+    as ``GetPool`` shows it. Not a copy of ``Elder.to_dict()``: for 10,000 elders those
+    dicts held 700,000 containers that every full garbage collection walked (issue 26)."""
+    pretest_score, final_score = elder.scores(RewardRange.from_pair(scale))
+    profiles = {}
+    for name, values in (("pretest", elder.pretest), ("final", elder.final)):
+        view = values.view()
+        view.flags.writeable = False
+        profiles[name] = view
     return PoolMember(
         student_id,
         kind,
         position,
         episodes,
-        elder.to_dict(),
-        sum(reward_range.normalise(float(r)) for r in elder.pretest),
-        sum(reward_range.normalise(float(r)) for r in elder.final),
+        {"name": elder.name, **profiles, "pretest_episode": elder.pretest_episode},
+        pretest_score,
+        final_score,
         len(elder.prior.gmms),
     )
+
+
+@dataclass(frozen=True)
+class FrozenElder:
+    """A joining elder as the pool keeps it (:func:`freeze_elder`)."""
+
+    elder: Elder
+    """As read back from the store: a student that freezes it now and one rebuilt from
+    the file after a restart hold the very same values."""
+    text: str
+    """Its pool row's JSON (``Elder.to_dict()``)."""
+
+
+def freeze_elder(elder: Elder, scale: Any) -> FrozenElder:
+    """The blocking part of a join, for the registry's blocking executor: serialising
+    the elder and reading it back, and its scores. A final profile of 10**6 returns made
+    this take seconds on the event loop (issue 26)."""
+    stored = elder.to_dict()
+    frozen = Elder.from_dict(stored)
+    frozen.scores(RewardRange.from_pair(scale))  # computed here, once, not on the loop
+    return FrozenElder(frozen, _json_in_pieces(stored))
+
+
+_JSON_PIECE = 20_000
+"""Returns encoded per ``json.dumps`` call (about 20 ms): one call holds the GIL to its
+end, so encoding a profile of 10**6 returns in one call kept the event loop from
+running for seconds even from another thread."""
+
+
+def _json_in_pieces(stored: dict[str, Any]) -> str:
+    """``json.dumps(stored)``, the same text, with its long profiles encoded a piece at a
+    time so that the event loop's thread gets the GIL in between."""
+    long = [key for key in ("pretest", "final") if len(stored[key]) > _JSON_PIECE]
+    if not long:
+        return json.dumps(stored)
+    text = json.dumps({**stored, **{key: f"@{key}@" for key in long}})
+    for key in long:
+        values = stored[key]
+        pieces = (
+            json.dumps(values[i : i + _JSON_PIECE])[1:-1]
+            for i in range(0, len(values), _JSON_PIECE)
+        )
+        # Names are ids ([A-Za-z0-9._-]), so the marker is found once, where it was put.
+        text = text.replace(f'"@{key}@"', "[" + ", ".join(pieces) + "]", 1)
+    return text
+
+
+@dataclass(frozen=True)
+class PoolSelection:
+    """The elders a new classroom-again student would freeze (:meth:`Pools.select`)."""
+
+    kinds: tuple[str, ...]
+    positions: tuple[int, ...]
+    """Their positions in the pool, in the pool's order: what a pool version stores."""
+    elders: tuple[Elder, ...]
 
 
 class Pools:
@@ -69,6 +148,7 @@ class Pools:
         self,
         rows: Sequence[tuple[str, int, str, str, int, Any]],
         reward_ranges: dict[str, tuple[float, float]],
+        versions: Sequence[tuple[str, int, tuple[int, ...] | None]] = (),
     ) -> None:
         self._pools: dict[str, list[PoolMember]] = {}
         self._next: dict[str, int] = {}
@@ -79,6 +159,20 @@ class Pools:
         self._elders: dict[tuple[str, str], Elder] = {}
         """Each member's elder, parsed once (when read from the store, or when it
         joined), for the students that freeze the pool."""
+        self._at: dict[tuple[str, int], Elder] = {}
+        """The same elders by position, as pool versions name them."""
+        self._rows: dict[str, list[tuple[str, int, int, int, Elder]]] = {}
+        """Each classroom's readable members in pool order, as :meth:`select` filters
+        them: (kind, pre-test profile size, pre-test episode, position, elder)."""
+        self._selected: dict[str, tuple[tuple[Any, ...], PoolSelection]] = {}
+        """Each classroom's latest selection and what it was made of (the pool only
+        grows, so the next student of the same setting takes it as it is)."""
+        self._versions: dict[str, dict[int, tuple[Elder, ...] | str]] = {}
+        """Each classroom's pool versions: their elders (shared by every student that
+        froze them), or why a stored version cannot be read."""
+        self._version_of: dict[str, dict[tuple[int, ...], int]] = {}
+        """Each classroom's readable versions by their positions (a student that
+        freezes the same elders as an earlier one refers to its version)."""
         for cid, position, sid, kind, episodes, elder in rows:
             if cid not in reward_ranges:
                 continue  # its classroom row is gone (cannot happen through the service)
@@ -87,6 +181,8 @@ class Pools:
                 parsed = Elder.from_dict(elder)
                 member = _member(sid, kind, position, episodes, parsed, reward_ranges[cid])
                 self._elders[cid, sid] = parsed
+                self._at[cid, position] = parsed
+                self._index(cid, member, parsed)
             except (KeyError, TypeError, ValueError, OverflowError):  # e.g. Infinity read as int
                 log.error(
                     "the pool of classroom %r has an unreadable elder %r at position %d; "
@@ -98,6 +194,58 @@ class Pools:
                 self._unreadable.setdefault(cid, set()).add(sid)
                 continue
             self._pools.setdefault(cid, []).append(member)
+        for cid, version, positions in versions:
+            if cid in reward_ranges:
+                self._versions.setdefault(cid, {})[version] = self._read_version(
+                    cid, version, positions
+                )
+
+    def _read_version(
+        self, cid: str, version: int, positions: tuple[int, ...] | None
+    ) -> tuple[Elder, ...] | str:
+        """A stored version's elders, or why they cannot be had (its students are then
+        unavailable, their rows kept; the elders of every other version are served)."""
+        if not positions:
+            return f"the stored pool version {version} of classroom {cid!r} is unreadable"
+        missing = [p for p in positions if (cid, p) not in self._at]
+        if missing:
+            return (
+                f"pool version {version} of classroom {cid!r} names the pool row at "
+                f"position {missing[0]}, which is missing or unreadable"
+            )
+        self._version_of.setdefault(cid, {})[positions] = version
+        return tuple(self._at[cid, p] for p in positions)
+
+    def _index(self, cid: str, member: PoolMember, elder: Elder) -> None:
+        row = (member.kind, elder.pretest.size, member.pretest_episode, member.position, elder)
+        self._rows.setdefault(cid, []).append(row)
+
+    def frozen(self, classroom_id: str, version: int, kinds: tuple[str, ...]) -> FrozenPool:
+        """A stored student's frozen pool (its version's shared elders), or a
+        ``ValueError`` saying why it cannot be read (:meth:`Store.students`)."""
+        elders = self._versions.get(classroom_id, {}).get(version)
+        if elders is None:
+            raise ValueError(f"its pool version {version} of classroom {classroom_id!r} is gone")
+        if isinstance(elders, str):
+            raise ValueError(elders)
+        return FrozenPool(kinds, elders, version)
+
+    def version_of(self, classroom_id: str, positions: tuple[int, ...]) -> int | None:
+        """The stored version that lists exactly these elders, if any."""
+        return self._version_of.get(classroom_id, {}).get(positions)
+
+    def next_version(self, classroom_id: str) -> int:
+        """The number a new version of this classroom takes (1, 2, ...)."""
+        return 1 + max(self._versions.get(classroom_id, {}), default=0)
+
+    def remember(self, classroom_id: str, version: int, selection: PoolSelection) -> None:
+        """A version just committed (with the first student that froze it)."""
+        self._versions.setdefault(classroom_id, {})[version] = selection.elders
+        self._version_of.setdefault(classroom_id, {})[selection.positions] = version
+
+    def size(self) -> int:
+        """Readable elders of every classroom's pool."""
+        return sum(len(members) for members in self._pools.values())
 
     def members(self, classroom_id: str) -> list[PoolMember]:
         return list(self._pools.get(classroom_id, ()))
@@ -109,19 +257,22 @@ class Pools:
         return any(m.student_id == student_id for m in self._pools.get(classroom_id, ()))
 
     def forget(self, classroom_id: str) -> None:
-        for table in (self._pools, self._next, self._unreadable):
+        tables = (self._pools, self._next, self._unreadable, self._rows, self._selected)
+        for table in (*tables, self._versions, self._version_of):
             table.pop(classroom_id, None)
         for key in [key for key in self._elders if key[0] == classroom_id]:
             del self._elders[key]
+        for at in [at for at in self._at if at[0] == classroom_id]:
+            del self._at[at]
 
-    def join(self, student: Student, elder: Elder) -> tuple[PoolMember, Op]:
-        """Append ``student`` as an elder; the store operation to commit with it."""
+    def join(self, student: Student, elder: Elder | FrozenElder) -> tuple[PoolMember, Op]:
+        """Append ``student`` as an elder; the store operation to commit with it. Pass
+        :func:`freeze_elder`'s result, computed off the loop, for a large elder."""
+        scale = student.classroom.reward_range
+        frozen = elder if isinstance(elder, FrozenElder) else freeze_elder(elder, scale)
         cid = student.classroom.classroom_id
         members = self._pools.setdefault(cid, [])
         kind = student.plan.kind if student.plan is not None else ""
-        # As read back from the store, so that a student frozen now and one rebuilt from
-        # the file after a restart hold the very same elders.
-        frozen = Elder.from_dict(elder.to_dict())
         position = self._next.get(cid, 0)
         self._next[cid] = position + 1
         member = _member(
@@ -129,59 +280,69 @@ class Pools:
             kind,
             position,
             student.teacher.episodes,
-            frozen,
-            student.classroom.reward_range,
+            frozen.elder,
+            scale,
         )
         members.append(member)
-        self._elders[cid, member.student_id] = frozen
+        self._elders[cid, member.student_id] = frozen.elder
+        self._at[cid, position] = frozen.elder
+        self._index(cid, member, frozen.elder)
         student.in_pool = True
         op = Store.op_join_pool(
-            cid, member.position, member.student_id, kind, member.episodes, member.elder
+            cid, member.position, member.student_id, kind, member.episodes, frozen.text
         )
         return member, op
 
-    def frozen_for(
+    def select(
         self,
         classroom_id: str,
         kinds: Sequence[str],
         pretest_grid: int,
         pretrain_episodes: int,
         dim: int,
-    ) -> FrozenPool:
-        """The stored prior of a new classroom-again student: the elders of ``kinds``
-        (every kind when empty) whose pre-test was taken as the student's will be (on a
-        grid of ``pretest_grid`` points per dimension after ``pretrain_episodes``), since
-        only profiles of the same tasks at the same episode can be compared."""
-        members = self.members(classroom_id)
-        if not members:
+    ) -> PoolSelection:
+        """What a new classroom-again student freezes: the elders of ``kinds`` (every
+        kind when empty) whose pre-test was taken as the student's will be (on a grid of
+        ``pretest_grid`` points per dimension after ``pretrain_episodes``), since only
+        profiles of the same tasks at the same episode can be compared. Linear in the
+        pool's size with small constants (a few ms for 10,000 elders)."""
+        rows = self._rows.get(classroom_id, [])
+        key = (len(rows), tuple(sorted(set(kinds))), pretest_grid, pretrain_episodes, dim)
+        latest = self._selected.get(classroom_id)
+        if latest is not None and latest[0] == key:
+            return latest[1]
+        if not rows:
             raise FailedPreconditionError(
                 f"the pool of classroom {classroom_id!r} is empty: train students with an "
                 "assessment plan that joins the pool (or mark them with AddToPool) first"
             )
         wanted = set(kinds)
-        of_kind = [m for m in members if not wanted or m.kind in wanted]
+        of_kind = [r for r in rows if r[0] in wanted] if wanted else rows
         if not of_kind:
-            known = sorted({m.kind for m in members})
+            known = sorted({r[0] for r in rows})
             raise FailedPreconditionError(
                 f"the pool of classroom {classroom_id!r} has no elder of the kinds "
                 f"{sorted(wanted)}; its kinds are {known}"
             )
+        # The setting (pretest_grid, pretrain_episodes) of each (profile size, episode):
+        # a pool has few distinct ones, so this stays a few ms for 10,000 elders.
         setting = {
-            m.student_id: (
-                pretest_grid_of(self._elders[classroom_id, m.student_id].pretest.size, dim),
-                m.pretest_episode,
-            )
-            for m in of_kind
+            (size, episode): (pretest_grid_of(size, dim), episode)
+            for size, episode in {(r[1], r[2]) for r in of_kind}
         }
         ours = (pretest_grid, pretrain_episodes)
-        comparable = [m for m in of_kind if setting[m.student_id] == ours]
+        comparable = [r for r in of_kind if setting[r[1], r[2]] == ours]
         if not comparable:
             which = f"kinds {sorted(wanted)} of " if wanted else ""
+            settings = [setting[r[1], r[2]] for r in of_kind]
             raise FailedPreconditionError(
-                _mismatch(f"the elders of {which}classroom {classroom_id!r}", ours, setting)
+                _mismatch(f"the elders of {which}classroom {classroom_id!r}", ours, settings)
             )
-        elders = tuple(self._elders[classroom_id, m.student_id] for m in comparable)
-        return FrozenPool(tuple(sorted(wanted)), elders)
+        positions = tuple(r[3] for r in comparable)
+        elders = tuple(r[4] for r in comparable)
+        selection = PoolSelection(tuple(sorted(wanted)), positions, elders)
+        self._selected[classroom_id] = (key, selection)
+        return selection
 
 
 def pretest_grid_of(size: int, dim: int) -> int:
@@ -195,12 +356,12 @@ def pretest_grid_of(size: int, dim: int) -> int:
     return 0
 
 
-def _mismatch(elders: str, ours: tuple[int, int], setting: dict[str, tuple[int, int]]) -> str:
+def _mismatch(elders: str, ours: tuple[int, int], setting: Sequence[tuple[int, int]]) -> str:
     """Why no elder is comparable with a new student, naming the hyperparameters to set:
     a classroom-again student's pre-test follows its hyperparameters alone, so a new user
     who passes the elders' AssessmentPlan (and no hyperparameters) must be told so."""
     names = ("pretest_grid", "pretrain_episodes")
-    counts = Counter(setting.values())
+    counts = Counter(setting)
     theirs = "; ".join(
         f"pretest_grid = {grid}, pretrain_episodes = {episodes} ({n} elder{'s' * (n != 1)})"
         for (grid, episodes), n in counts.most_common()

@@ -38,8 +38,9 @@ its C_raw keeps at least one Gaussian above the LP threshold (0.2): :func:`admis
 from __future__ import annotations
 
 import hashlib
+from collections import Counter
 from collections.abc import Sequence
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 from typing import Any
 
 import numpy as np
@@ -51,6 +52,7 @@ __all__ = [
     "ELDER_FORMAT",
     "ELDER_VERSION",
     "POOL_FORMAT",
+    "POOL_VERSION_FORMAT",
     "Elder",
     "FrozenPool",
     "Selection",
@@ -58,6 +60,7 @@ __all__ = [
     "admissible",
     "classroom_fingerprint",
     "parse_classroom",
+    "pool_reference_from_dict",
     "pretest_tasks",
     "select_elder",
     "stored_prior_from_dict",
@@ -126,6 +129,13 @@ class Elder:
     """Episode count of its pre-test (the end of its pre-training phase)."""
     final: np.ndarray
     """Raw returns on the pre-test set at the end of its training."""
+    _memo: dict[tuple[Any, ...], Any] = field(
+        default_factory=dict, init=False, repr=False, compare=False
+    )
+    """What is computed once per elder and read by every student that freezes a pool
+    with it (issue 26: recomputing it per student made AddStudent take 50 s with 10,000
+    elders): its normalised profiles, their sums and its admission, by scale and LP
+    threshold. An elder is never changed once built, so these never go stale."""
 
     def __post_init__(self) -> None:
         if not isinstance(self.name, str) or not self.name:
@@ -137,6 +147,44 @@ class Elder:
         object.__setattr__(self, "pretest", pretest)
         object.__setattr__(self, "final", final)
         object.__setattr__(self, "pretest_episode", int(self.pretest_episode))
+
+    def normalised(self, reward_range: RewardRange) -> tuple[np.ndarray, np.ndarray]:
+        """Its pre-test and final profiles normalised with ``reward_range`` (read-only),
+        as a teacher compares them (the reference maps returns to [0, 1] with
+        ``np.interp``, which clips: module doc)."""
+        key = ("normalised", reward_range.low, reward_range.high)
+        cached = self._memo.get(key)
+        if cached is None:
+            pretest = reward_range.normalise_all(self.pretest)
+            final = reward_range.normalise_all(self.final)
+            pretest.flags.writeable = final.flags.writeable = False
+            cached = self._memo[key] = (pretest, final)
+        return cached
+
+    def scores(self, reward_range: RewardRange) -> tuple[float, float]:
+        """The sums of its normalised pre-test and final profiles (the pool's scores and
+        the admission rule's comparison), summed in order as ``sum()`` always did."""
+        key = ("scores", reward_range.low, reward_range.high)
+        cached = self._memo.get(key)
+        if cached is None:
+            pretest, final = self.normalised(reward_range)
+            cached = self._memo[key] = (sum(pretest.tolist()), sum(final.tolist()))
+        return cached
+
+    def admission(self, delta_lp: float, reward_range: RewardRange) -> str | None:
+        """:func:`admissible`, computed once per threshold and scale."""
+        key = ("admission", float(delta_lp), reward_range.low, reward_range.high)
+        if key not in self._memo:
+            pretest, final = self.scores(reward_range)
+            reason = None
+            if final < pretest:
+                reason = (
+                    f"its final profile ({final:.2f}) is below its pre-test profile ({pretest:.2f})"
+                )
+            elif not self.prior.has_niche(delta_lp):
+                reason = f"its ALP-GMM run has no Gaussian with LP above {delta_lp}"
+            self._memo[key] = reason
+        return self._memo[key]
 
     def to_dict(self) -> dict[str, Any]:
         return {
@@ -178,7 +226,10 @@ class Elder:
 
 
 POOL_FORMAT = "classroom.pool"
-"""Format tag of a :class:`FrozenPool`'s JSON form."""
+"""Format tag of a :class:`FrozenPool`'s JSON form with its elders inline."""
+POOL_VERSION_FORMAT = "classroom.pool-version"
+"""Format tag of a :class:`FrozenPool` stored by reference: its pool version's number and
+its kinds (the elders are the classroom's pool rows that version lists)."""
 
 
 @dataclass(frozen=True)
@@ -189,8 +240,22 @@ class FrozenPool:
 
     kinds: tuple[str, ...]
     elders: tuple[Elder, ...]
+    version: int | None = None
+    """The classroom's pool version that lists these elders (the store's
+    ``pool_versions``, docs/durability.md): the student's row then holds only this
+    reference, and students that froze the same elders share them, in the file and in
+    memory (issue 26: each stored its own 31.8 MB copy of a 10,000-elder pool). None: the
+    elders are stored inline, as before schema 5 (kept by the migration for a copy that
+    does not match the pool's rows)."""
 
     def to_dict(self) -> dict[str, Any]:
+        """The stored form: the reference when there is a version, else every elder."""
+        if self.version is not None:
+            return {
+                "format": POOL_VERSION_FORMAT,
+                "version": self.version,
+                "kinds": list(self.kinds),
+            }
         return {
             "format": POOL_FORMAT,
             "kinds": list(self.kinds),
@@ -216,10 +281,26 @@ for a classroom-again student, the pool it chooses its elder from."""
 
 
 def stored_prior_from_dict(data: object) -> StoredPrior:
-    """Parse a stored prior's JSON form (:class:`FrozenPool` or :class:`Prior`)."""
+    """Parse a stored prior's JSON form (:class:`FrozenPool` or :class:`Prior`); a pool
+    stored by reference is resolved by the store's reader (:func:`pool_reference_from_dict`)."""
     if isinstance(data, dict) and data.get("format") == POOL_FORMAT:
         return FrozenPool.from_dict(data)
+    if isinstance(data, dict) and data.get("format") == POOL_VERSION_FORMAT:
+        raise ValueError("a pool version reference needs its classroom's pool to be read")
     return Prior.from_dict(data)
+
+
+def pool_reference_from_dict(data: object) -> tuple[int, tuple[str, ...]] | None:
+    """(version, kinds) of a :class:`FrozenPool` stored by reference; None for another
+    stored prior; a ``ValueError`` naming the problem for a malformed reference."""
+    if not isinstance(data, dict) or data.get("format") != POOL_VERSION_FORMAT:
+        return None
+    version, kinds = data.get("version"), data.get("kinds")
+    if isinstance(version, bool) or not isinstance(version, int) or version < 1:
+        raise ValueError(f"a pool version reference needs a version >= 1, got {version!r}")
+    if not isinstance(kinds, list) or not all(isinstance(k, str) for k in kinds):
+        raise ValueError("a pool version reference's kinds must be a list of strings")
+    return version, tuple(kinds)
 
 
 def parse_classroom(
@@ -239,16 +320,31 @@ def parse_classroom(
     elders = tuple(Elder.from_dict(e) for e in classroom)  # type: ignore[attr-defined]
     if not elders:
         raise ValueError("the classroom is empty: it needs at least one elder to choose from")
-    names = [e.name for e in elders]
-    duplicates = sorted({n for n in names if names.count(n) > 1})
+    counts = Counter(e.name for e in elders)  # linear: a pool may hold 10,000 elders
+    duplicates = sorted(name for name, n in counts.items() if n > 1)
     if duplicates:
         raise ValueError(f"the classroom names elders twice: {', '.join(duplicates)}")
+    # Whether a prior fits depends only on its box and scale, which a pool's elders
+    # share: each distinct one is checked once (issue 26: 0.65 ms per elder otherwise).
+    fits: dict[tuple[bytes, bytes, float, float], str] = {}
     for elder in elders:
-        try:
-            elder.prior.check_compatible(space, reward_range)
-        except ValueError as error:
-            raise ValueError(f"elder {elder.name!r}: {error}") from None
-        check_profile(elder.pretest, length, f"elder {elder.name!r}: pretest profile")
+        prior = elder.prior
+        key = (
+            prior.space.low.tobytes(),
+            prior.space.high.tobytes(),
+            prior.reward_range.low,
+            prior.reward_range.high,
+        )
+        if key not in fits:
+            try:
+                prior.check_compatible(space, reward_range)
+                fits[key] = ""
+            except ValueError as error:
+                fits[key] = str(error)
+        if fits[key]:
+            raise ValueError(f"elder {elder.name!r}: {fits[key]}")
+        if elder.pretest.size != length:  # an Elder's profiles are finite vectors already
+            check_profile(elder.pretest, length, f"elder {elder.name!r}: pretest profile")
         if elder.pretest_episode != episode:
             raise ValueError(
                 f"elder {elder.name!r} took its pre-test at episode {elder.pretest_episode}, "
@@ -261,14 +357,9 @@ def parse_classroom(
 def admissible(elder: Elder, delta_lp: float, reward_range: RewardRange) -> str | None:
     """None if ``elder`` may join a classroom, else why not (the reference's notebook rule:
     it progressed between its pre-test and the end, and C_raw has a Gaussian above
-    ``delta_lp``)."""
-    pretest = sum(reward_range.normalise(float(r)) for r in elder.pretest)
-    final = sum(reward_range.normalise(float(r)) for r in elder.final)
-    if final < pretest:
-        return f"its final profile ({final:.2f}) is below its pre-test profile ({pretest:.2f})"
-    if not len(elder.prior.niches(delta_lp)):
-        return f"its ALP-GMM run has no Gaussian with LP above {delta_lp}"
-    return None
+    ``delta_lp``). Computed once per elder, threshold and scale (:meth:`Elder.admission`),
+    not once per student that freezes the pool."""
+    return elder.admission(delta_lp, reward_range)
 
 
 @dataclass(frozen=True)
@@ -297,7 +388,7 @@ class Selection:
 
 def select_elder(
     pretest: np.ndarray,
-    elder_pretests: Sequence[np.ndarray],
+    elder_pretests: Sequence[np.ndarray] | np.ndarray,
     elder_finals: Sequence[np.ndarray],
     names: Sequence[str],
     k: int,
@@ -305,18 +396,27 @@ def select_elder(
     """k nearest elders by pre-test profile, then the best by final profile (module doc).
 
     All profiles are vectors of the same length (normalised returns in the teacher).
+    ``elder_pretests`` may be one 2-D array, a row per elder (what a teacher keeps for a
+    large classroom: checked as a whole, not row by row).
     """
     if int(k) < 1:
         raise ValueError(f"k must be >= 1, got {k}")
     if not len(elder_pretests):
         raise ValueError("the classroom is empty: it needs at least one elder to choose from")
     current = check_profile(pretest, np.asarray(elder_pretests[0]).size, "pre-test profile")
-    table = np.array(
-        [
-            check_profile(p, current.size, f"elder {names[i]!r}: pretest profile")
-            for i, p in enumerate(elder_pretests)
-        ]
-    )
+    if isinstance(elder_pretests, np.ndarray) and elder_pretests.ndim == 2:
+        table = elder_pretests.astype(np.float64, copy=False)
+        finite = np.isfinite(table).all(axis=1)
+        if not finite.all():
+            bad = int(np.flatnonzero(~finite)[0])
+            check_profile(table[bad], current.size, f"elder {names[bad]!r}: pretest profile")
+    else:
+        table = np.array(
+            [
+                check_profile(p, current.size, f"elder {names[i]!r}: pretest profile")
+                for i, p in enumerate(elder_pretests)
+            ]
+        )
     distances = np.sqrt(np.sum((table - current) ** 2, axis=1))
     order = np.lexsort((np.arange(distances.size), distances))[: min(int(k), distances.size)]
     scores = [round(float(np.sum(elder_finals[i])), SCORE_DECIMALS) for i in order]

@@ -329,6 +329,9 @@ class ClassroomAGAINTeacher(Teacher):
             reasons = "; ".join(f"{n}: {r}" for n, r in self.excluded.items())
             raise ValueError(f"no elder of the classroom can teach: {reasons}")
         self._fingerprint = classroom_fingerprint(self.classroom)
+        self._table: tuple[np.ndarray, list[np.ndarray], list[str]] | None = None
+        """The admitted elders' normalised pre-tests (one row each), finals and names,
+        built at the first selection (a pool may hold 10,000 elders)."""
         self.alp_gmm = self._new_alp_gmm()
         self._fitter: Any = None
         self.pretest: np.ndarray | None = None
@@ -384,21 +387,22 @@ class ClassroomAGAINTeacher(Teacher):
         }
 
     def _normalise(self, raw: np.ndarray) -> np.ndarray:
-        return np.array([self.reward_range.normalise(float(r)) for r in raw], dtype=np.float64)
+        return self.reward_range.normalise_all(raw)
 
     def _choose(self, normalised: np.ndarray) -> tuple[Selection, _ElderCurriculum]:
         selection = self._select(normalised)
         return selection, self._new_expert(self.classroom[selection.chosen], self.alp_gmm)
 
     def _select(self, normalised: np.ndarray) -> Selection:
-        admitted = [self.classroom[i] for i in self._admitted]
-        local = select_elder(
-            normalised,
-            [self._normalise(e.pretest) for e in admitted],
-            [self._normalise(e.final) for e in admitted],
-            [e.name for e in admitted],
-            self.k,
-        )
+        if self._table is None:
+            profiles = [self.classroom[i].normalised(self.reward_range) for i in self._admitted]
+            self._table = (
+                np.array([pretest for pretest, _ in profiles], dtype=np.float64),
+                [final for _, final in profiles],
+                [self.classroom[i].name for i in self._admitted],
+            )
+        pretests, finals, names = self._table
+        local = select_elder(normalised, pretests, finals, names, self.k)
         return Selection(
             chosen=self._admitted[local.chosen],
             name=local.name,

@@ -30,6 +30,23 @@ PRIOR_FORMAT = "classroom.prior"
 PRIOR_VERSION = 1
 
 
+_SPACES: dict[str, TaskSpace] = {}
+"""Task spaces read from priors, by their JSON values: a classroom's pool of thousands of
+elders has one box, so it is parsed and checked once, not once per elder (issue 26)."""
+
+
+def _shared_space(low: object, high: object) -> TaskSpace:
+    """``TaskSpace.from_bounds(low, high)``, one object per distinct pair (they are never
+    changed); an invalid pair raises as ``from_bounds`` does."""
+    key = repr((low, high))
+    space = _SPACES.get(key)
+    if space is None:
+        space = TaskSpace.from_bounds(low, high)  # type: ignore[arg-type]
+        if len(_SPACES) < 256:
+            _SPACES[key] = space
+    return space
+
+
 @dataclass(frozen=True)
 class PriorGMM:
     """One GMM of C_raw with its R_raw entry."""
@@ -90,6 +107,12 @@ class Prior:
                 thresholds.append(gmm.reward_mean)
         return Niches(tuple(kept), tuple(thresholds))
 
+    def has_niche(self, delta_lp: float) -> bool:
+        """Whether :meth:`niches` keeps anything (a Gaussian with LP_kt above ``delta_lp``),
+        without building the kept mixtures: the classroom's admission rule asks only this,
+        for every elder of a pool (issue 26: building them cost 3.6 ms per elder)."""
+        return any(bool(np.any(gmm.mixture.alp > delta_lp)) for gmm in self.gmms)
+
     def to_dict(self) -> dict[str, Any]:
         return {
             "format": PRIOR_FORMAT,
@@ -122,7 +145,7 @@ class Prior:
                 f"format={data.get('format')!r} version={data.get('version')!r}"
             )
         try:
-            space = TaskSpace.from_bounds(data["task_space"]["low"], data["task_space"]["high"])
+            space = _shared_space(data["task_space"]["low"], data["task_space"]["high"])
             reward_range = RewardRange.from_pair(data["reward_range"])
             gmms = []
             for entry in data["gmms"]:

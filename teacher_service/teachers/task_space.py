@@ -190,5 +190,18 @@ class RewardRange:
         unit = (reward - self.low) / (self.high - self.low)
         return min(1.0, max(0.0, unit))
 
+    def normalise_all(self, rewards: np.ndarray) -> np.ndarray:
+        """:meth:`normalise` of each value, bit for bit (the same IEEE operations; ``+ 0.0``
+        turns the -0.0 that ``np.clip`` keeps into the 0.0 that ``max`` returns), at numpy
+        speed: a profile of 10**6 returns took seconds one call at a time (issue 26)."""
+        values = np.asarray(rewards, dtype=np.float64)
+        span = self.high - self.low
+        if values.size and float(np.abs(values).max()) + abs(self.low) > 1e300 * min(1.0, span):
+            with np.errstate(over="ignore"):  # as the float arithmetic: inf, then clipped
+                unit = (values - self.low) / span
+        else:  # no overflow possible (np.errstate costs more than the arithmetic)
+            unit = (values - self.low) / span
+        return np.clip(unit, 0.0, 1.0) + 0.0
+
     def to_list(self) -> list[float]:
         return [self.low, self.high]

@@ -546,7 +546,8 @@ def _continue_all(db: str, tasks: dict[str, Any]) -> dict[str, list[list[float]]
 
 
 def test_a_schema_3_database_gains_the_pool_and_its_students_continue(tmp_path: Path) -> None:
-    """3 -> 4 adds the pool table (classroom teaching); nothing stored before changes."""
+    """3 -> 4 adds the pool table (classroom teaching), 4 -> 5 the pool versions; nothing
+    stored before changes."""
     db = str(tmp_path / "v3.db")
     registry = BlockingRegistry(Store(db))
     registry.create_classroom(SPEC)
@@ -567,15 +568,18 @@ def test_a_schema_3_database_gains_the_pool_and_its_students_continue(tmp_path: 
     with sqlite3.connect(db) as conn:
         version = conn.execute("SELECT value FROM meta WHERE key='schema_version'").fetchone()
         assert conn.execute("SELECT COUNT(*) FROM pool").fetchone()[0] == 0
-    assert version == ("4",)
+    assert version == (str(SCHEMA_VERSION),)
 
 
 def test_a_newer_database_is_refused_by_name(tmp_path: Path) -> None:
-    db = str(tmp_path / "v5.db")
+    db = str(tmp_path / "newer.db")
     Store(db).close()
+    newer = SCHEMA_VERSION + 1
     with sqlite3.connect(db) as conn:
-        conn.execute("UPDATE meta SET value = '5' WHERE key = 'schema_version'")
-    with pytest.raises(StoreError, match="has schema version 5, this server reads version 4"):
+        conn.execute(f"UPDATE meta SET value = '{newer}' WHERE key = 'schema_version'")
+    with pytest.raises(
+        StoreError, match=f"has schema version {newer}, this server reads version {SCHEMA_VERSION}"
+    ):
         Store(db)
 
 
