@@ -11,6 +11,7 @@ property, milliseconds per push, and the service builds a figure for every updat
 
 from __future__ import annotations
 
+import base64
 import math
 from collections.abc import Sequence
 from typing import Any
@@ -29,10 +30,12 @@ __all__ = [
     "ellipse_shapes",
     "history_figure",
     "in_list_figure",
+    "packed",
     "returns_figure",
     "scores_figure",
     "stages_figure",
     "task_space_figure",
+    "unpacked",
 ]
 
 ALP_SCALE = "Viridis"
@@ -47,6 +50,20 @@ _MARGIN = dict(l=60, r=20, t=40, b=50)
 
 def _round(values: Any, digits: int = 4) -> list[Any]:
     return np.round(np.asarray(values, dtype=np.float64), digits).tolist()
+
+
+def packed(values: Any) -> dict[str, str]:
+    """A numeric array as Plotly's typed-array spec (float32, base64): what plotly.js
+    decodes itself, and a hundred times cheaper to encode than a JSON list of floats."""
+    data = np.ascontiguousarray(values, dtype="<f4")
+    return {"dtype": "f4", "bdata": base64.b64encode(data.tobytes()).decode("ascii")}
+
+
+def unpacked(values: Any) -> np.ndarray:
+    """The array of a :func:`packed` spec (or of a plain list)."""
+    if isinstance(values, dict):
+        return np.frombuffer(base64.b64decode(values["bdata"]), dtype="<f4").astype(np.float64)
+    return np.asarray(values, dtype=np.float64)
 
 
 _CIRCLE = np.array(
@@ -127,7 +144,7 @@ def ellipse_shapes(
     return shapes
 
 
-def _alp_bar(alp_max: float, x: float = 1.02) -> dict[str, Any]:
+def _alp_bar(alp_max: float, x: float = 1.02, length: float = 0.45) -> dict[str, Any]:
     """An invisible trace that only draws the ALP colour bar."""
     return {
         "type": "scatter",
@@ -142,7 +159,12 @@ def _alp_bar(alp_max: float, x: float = 1.02) -> dict[str, Any]:
             "cmax": max(alp_max, 1e-9),
             "colorscale": ALP_SCALE,
             "showscale": True,
-            "colorbar": {"title": {"text": "ALP"}, "x": x, "len": 0.45, "y": 0.25},
+            "colorbar": {
+                "title": {"text": "ALP"},
+                "x": x,
+                "len": length,
+                "y": length / 2 if length < 1 else 0.5,
+            },
         },
     }
 
@@ -193,12 +215,12 @@ def task_space_figure(
     points = {
         "type": "scattergl" if len(tasks) > 2000 else "scatter",
         "name": "recent tasks",
-        "x": _round(tasks[:, x]),
-        "y": _round(tasks[:, y]),
+        "x": packed(tasks[:, x]),
+        "y": packed(tasks[:, y]),
         "mode": "markers",
         "marker": {
             "size": 6,
-            "color": _round(rewards, 3),
+            "color": packed(rewards),
             "cmin": reward_range[0],
             "cmax": reward_range[1],
             "colorscale": RETURN_SCALE,
@@ -212,7 +234,7 @@ def task_space_figure(
     return {
         "data": [points, _means_trace(gaussians, pair), _alp_bar(alp_max)],
         "layout": {
-            "title": {"text": title},
+            "title": {"text": title, "x": 0.01, "xanchor": "left"},
             **_axes(names, low, high, pair),
             "shapes": ellipse_shapes(gaussians, pair, alp_max) if shapes is None else shapes,
             "margin": {**_MARGIN, "r": 120},
@@ -248,9 +270,13 @@ def history_figure(
     ]
     last = len(fits) - 1
     return {
-        "data": [_alp_bar(alp_max)],
+        "data": [_alp_bar(alp_max, length=1.0)],
         "layout": {
-            "title": {"text": f"refit {last + 1} of {len(fits)}, at episode {fits[-1].episode}"},
+            "title": {
+                "text": f"refit {last + 1} of {len(fits)}, at episode {fits[-1].episode}",
+                "x": 0.01,
+                "xanchor": "left",
+            },
             **_axes(names, low, high, pair),
             "shapes": shapes[last],
             "sliders": [
@@ -267,17 +293,23 @@ def history_figure(
 
 
 def returns_figure(
-    episodes: np.ndarray, returns: np.ndarray, reward_range: tuple[float, float], window: int = 50
+    episodes: np.ndarray,
+    returns: np.ndarray,
+    reward_range: tuple[float, float],
+    window: int = 50,
+    dots: int = 500,
+    line_points: int = 500,
 ) -> dict[str, Any]:
-    """Each episode's return (dots) and their running mean over ``window`` episodes."""
+    """The latest ``dots`` episodes' returns (dots) and the running mean of all of them
+    over ``window`` episodes (a line of at most ``line_points`` points)."""
     episodes = np.asarray(episodes, dtype=np.float64)
     returns = np.asarray(returns, dtype=np.float64)
     data: list[dict[str, Any]] = [
         {
-            "type": "scattergl" if len(returns) > 2000 else "scatter",
+            "type": "scatter",
             "name": "return",
-            "x": _round(episodes, 1),
-            "y": _round(returns, 3),
+            "x": packed(episodes[-dots:]),
+            "y": packed(returns[-dots:]),
             "mode": "markers",
             "marker": {"size": 3, "color": "rgba(31, 119, 180, 0.35)"},
         }
@@ -285,12 +317,16 @@ def returns_figure(
     if len(returns):
         width = min(window, len(returns))
         mean = np.convolve(returns, np.ones(width) / width, mode="valid")
+        at = episodes[width - 1 :]
+        if len(mean) > line_points:  # evenly thinned, the latest point kept
+            keep = np.linspace(0, len(mean) - 1, line_points).round().astype(int)
+            mean, at = mean[keep], at[keep]
         data.append(
             {
                 "type": "scatter",
-                "name": f"mean of {width}",
-                "x": _round(episodes[width - 1 :], 1),
-                "y": _round(mean, 3),
+                "name": f"running mean ({width})",
+                "x": packed(at),
+                "y": packed(mean),
                 "mode": "lines",
                 "line": {"color": "#d62728", "width": 2},
             }
@@ -327,7 +363,7 @@ def in_list_figure(in_list: InList) -> dict[str, Any]:
             }
         ],
         "layout": {
-            "title": {"text": f"IN list: {current}"},
+            "title": {"text": f"IN list: {current}", "x": 0.01, "xanchor": "left"},
             "xaxis": {"title": {"text": "entry of C"}, "dtick": 1},
             "yaxis": {"title": {"text": "threshold R (normalised return)"}},
             "margin": _MARGIN,

@@ -15,7 +15,7 @@ from typing import Any
 from teacher_service.teachers import GaussianView
 from teacher_service.teachers.base import gaussian_views
 
-__all__ = ["Fit", "InList", "TeacherDetails", "details_of"]
+__all__ = ["Fit", "InList", "TeacherDetails", "details_of", "recorded_returns"]
 
 
 @dataclass(frozen=True)
@@ -96,3 +96,13 @@ def details_of(
             str(curriculum.variant),
         )
     return TeacherDetails(fits, in_list)
+
+
+def recorded_returns(teacher: Any) -> Any:
+    """Every return the teacher's ALP-GMM recorded (normalised to [0, 1] by the reward
+    range, so clipped to it), oldest first, or None for teachers that keep none: the
+    return curve's past before a page opened."""
+    live = _alp_gmm(teacher)
+    history = getattr(live, "history", None)
+    rewards = getattr(history, "rewards", None)
+    return None if rewards is None else rewards.copy()

@@ -31,7 +31,12 @@ from typing import Any, Protocol
 import numpy as np
 
 from teacher_service.dashboard import figures, pages
-from teacher_service.dashboard.introspect import Fit, TeacherDetails, details_of
+from teacher_service.dashboard.introspect import (
+    Fit,
+    TeacherDetails,
+    details_of,
+    recorded_returns,
+)
 from teacher_service.errors import NotFoundError
 from teacher_service.models import ClassroomInfo, CurriculumView
 
@@ -199,6 +204,21 @@ class ReturnCurve:
         self.last = 0
         """The newest episode number in the curve."""
 
+    def seed(self, last_episode: int, returns: np.ndarray) -> None:
+        """Start with older returns (episodes up to ``last_episode``), averaged in blocks
+        to at most half of :data:`MAX_CURVE` points."""
+        returns = np.asarray(returns, dtype=np.float64)
+        if not len(returns) or last_episode < 1:
+            return
+        returns = returns[-last_episode:]
+        numbers = np.arange(last_episode - len(returns) + 1, last_episode + 1, dtype=np.float64)
+        block = max(1, -(-len(returns) // (MAX_CURVE // 2)))
+        cut = len(returns) // block * block
+        head = len(returns) - cut  # the oldest few that do not fill a block are dropped
+        self.episodes = numbers[head:].reshape(-1, block).mean(axis=1)
+        self.returns = returns[head:].reshape(-1, block).mean(axis=1)
+        self.last = last_episode
+
     def add(self, view: CurriculumView) -> None:
         n = len(view.recent_rewards)
         first = view.state.episodes - n + 1  # recent episodes are the last n, oldest first
@@ -272,7 +292,7 @@ class StudentFeed:
     def _due(self) -> None:
         self._timer = None
         if self._flushing is None or self._flushing.done():
-            self._flushing = asyncio.create_task(self._refresh(curriculum=False))
+            self._flushing = asyncio.create_task(self._refresh_logged())
         else:  # a refresh is running (waiting for the turn): try again later
             self._reported()
 
@@ -286,6 +306,14 @@ class StudentFeed:
             self._curriculum_changed = True
             self._reported()
 
+    async def _refresh_logged(self) -> None:
+        try:
+            await self._refresh(curriculum=False)
+        except asyncio.CancelledError:
+            raise
+        except Exception:  # the pages keep their last state; the next report tries again
+            log.exception("dashboard: updating %s/%s failed", *self.key)
+
     async def _refresh(self, curriculum: bool, first: CurriculumView | None = None) -> None:
         curriculum = curriculum or self._curriculum_changed
         self._curriculum_changed = False
@@ -297,6 +325,11 @@ class StudentFeed:
             view = first
             async with student.turn:
                 details = details_of(student.teacher, MAX_FITS, known)
+                past = recorded_returns(student.teacher)
+            if past is not None:  # the teacher's record, before the recent episodes
+                low, high = student.classroom.reward_range
+                before = view.state.episodes - len(view.recent_rewards)
+                self.curve.seed(before, low + past[:before] * (high - low))
         else:
             async with student.turn:
                 view = student.view(kept, kept)
@@ -340,7 +373,9 @@ class StudentFeed:
         assert self.view is not None
         spec = self._spec()
         parts = {
-            "info": _html(pages.student_info(self.view, self._student.info())),
+            "info": _html(
+                pages.student_info(self.view, self._student.spec, self._student.prior_origin)
+            ),
             "returns": _figure(
                 figures.returns_figure(self.curve.episodes, self.curve.returns, spec.reward_range)
             ),

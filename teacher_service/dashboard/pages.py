@@ -14,7 +14,7 @@ from html import escape
 from typing import Any
 from urllib.parse import quote
 
-from teacher_service.models import ClassroomChoice, ClassroomInfo, CurriculumView, StudentInfo
+from teacher_service.models import ClassroomChoice, ClassroomInfo, CurriculumView, TeacherSpec
 
 __all__ = [
     "classrooms_page",
@@ -170,11 +170,11 @@ def _rows(items: Iterable[tuple[str, str]]) -> str:
     return "".join(f"<tr><th>{escape(k)}</th><td>{v}</td></tr>" for k, v in items)
 
 
-def student_info(view: CurriculumView, info: StudentInfo) -> str:
+def student_info(view: CurriculumView, teacher: TeacherSpec, prior_origin: str) -> str:
     """The curriculum in numbers: teacher, episodes, fits, mixture, IN position."""
     state = view.state
     items = [
-        ("teacher", f"{escape(info.teacher.algorithm)} (seed {info.teacher.seed})"),
+        ("teacher", f"{escape(teacher.algorithm)} (seed {teacher.seed})"),
         ("episodes", f'<span id="episodes">{state.episodes}</span>'),
         ("tasks issued", str(view.tasks_issued)),
         ("curriculum version", str(view.version)),
@@ -184,8 +184,8 @@ def student_info(view: CurriculumView, info: StudentInfo) -> str:
     ]
     if state.in_length is not None and state.in_index is not None:
         items.append(("IN position", f"{state.in_index + 1} of {state.in_length}"))
-    if info.prior_origin:
-        items.append(("prior", escape(info.prior_origin)))
+    if prior_origin:
+        items.append(("prior", escape(prior_origin)))
     items.extend((f"{k}", _number(v)) for k, v in sorted(state.extra.items()))
     return f"<table class=kv>{_rows(items)}</table>"
 

@@ -81,3 +81,14 @@ def test_experiment_page_streams_the_snapshot(tmp_path: Path) -> None:
             stream.close()
     finally:
         server.stop()
+
+
+def test_http_needs_the_embedded_teacher(tmp_path: Path) -> None:
+    import pytest
+
+    from orchestration.experiment import RunOptions, _Teacher
+
+    spec = spec_from_dict(tomllib.loads(SPEC))
+    options = RunOptions(out=tmp_path, teacher="127.0.0.1:1", http="0")
+    with pytest.raises(ValueError, match="classroom serve --http"):
+        _Teacher(spec, options)

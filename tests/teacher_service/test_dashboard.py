@@ -16,7 +16,7 @@ import pytest
 
 from teacher_service.client import TeacherClient
 from teacher_service.dashboard import parse_http_address
-from teacher_service.dashboard.figures import ellipse_path, in_list_figure
+from teacher_service.dashboard.figures import ellipse_path, in_list_figure, packed, unpacked
 from teacher_service.dashboard.introspect import InList
 from teacher_service.dashboard.pages import markdown_table, pool_choice
 from teacher_service.models import ClassroomChoice, Neighbour
@@ -108,11 +108,11 @@ def test_student_stream_pushes_each_new_report(served: Any) -> None:
         first = stream.wait_for(stream.updates)[0]
         tasks = figure(first["tasks"])
         points, means = tasks["data"][0], tasks["data"][1]
-        assert len(points["x"]) == len(points["marker"]["color"]) == 120
+        assert len(unpacked(points["x"])) == len(unpacked(points["marker"]["color"])) == 120
         shapes = tasks["layout"]["shapes"]
         assert shapes and len(shapes) == len(means["x"])  # an ellipse per Gaussian
         assert all(s["path"].startswith("M ") and s["path"].endswith(" Z") for s in shapes)
-        assert figure(first["returns"])["data"][0]["x"][-1] == 120
+        assert unpacked(figure(first["returns"])["data"][0]["x"])[-1] == 120
         history = figure(first["history"])
         assert len(history["layout"]["sliders"][0]["steps"]) == 2  # fits at 50 and 100
         assert 'id="episodes">120<' in first["info"]["html"]
@@ -121,7 +121,7 @@ def test_student_stream_pushes_each_new_report(served: Any) -> None:
         later = stream.wait_for(
             lambda: [u for u in stream.updates() if 'id="episodes">150<' in u["info"]["html"]]
         )[0]
-        assert figure(later["returns"])["data"][0]["x"][-1] == 150
+        assert unpacked(figure(later["returns"])["data"][0]["x"])[-1] == 150
         assert "history" in later  # the refit at 150 changed the curriculum
         assert len(figure(later["history"])["layout"]["sliders"][0]["steps"]) == 3
         # Quiet without reports: nothing but keep-alives.
@@ -296,3 +296,64 @@ def test_pool_choice_and_table_fragments_escape() -> None:
     assert "<e2>" not in html and "&lt;e2&gt;" in html and 'class="chosen"' in html
     table = markdown_table("| a | <b> |\n|---|---|\n| 1 | 2 |\n\nnote <x>")
     assert "<th>&lt;b&gt;</th>" in table and "<td>2</td>" in table and "note &lt;x&gt;" in table
+
+
+def test_return_curve_starts_from_the_teachers_record() -> None:
+    from types import SimpleNamespace
+
+    from teacher_service.dashboard.introspect import recorded_returns
+    from teacher_service.dashboard.live import MAX_CURVE, ReturnCurve
+    from teacher_service.teachers import make_teacher
+
+    teacher = make_teacher("alp-gmm", LOW, HIGH, seed=1, reward_range=(-100.0, 300.0))
+    for i in range(30):
+        teacher.update(teacher.sample_task(), -100.0 + 10 * i)
+    np.testing.assert_allclose(recorded_returns(teacher), np.arange(30) / 40)
+    assert recorded_returns(make_teacher("random", LOW, HIGH, seed=1)) is None
+
+    curve = ReturnCurve()
+    curve.seed(10_000, np.linspace(0.0, 1.0, 10_000))  # episodes 1 to 10,000
+    assert len(curve.returns) == MAX_CURVE // 2 and curve.last == 10_000
+    assert curve.episodes[-1] == 9995.5  # the mean of the last block of 10
+    view = SimpleNamespace(state=SimpleNamespace(episodes=10_500), recent_rewards=np.ones(500))
+    curve.add(view)
+    assert curve.last == 10_500 and curve.episodes[-1] == 10_500 and curve.returns[-1] == 1.0
+
+
+def test_tls_serves_the_dashboard_over_https(tmp_path: Path) -> None:
+    import shutil
+    import ssl
+    import urllib.request
+
+    if shutil.which("openssl") is None:
+        pytest.skip("needs the openssl command to make a self-signed certificate")
+    cert, key = tmp_path / "c.pem", tmp_path / "k.pem"
+    subprocess.run(
+        [
+            *("openssl", "req", "-x509", "-newkey", "rsa:2048", "-days", "1", "-nodes"),
+            *("-keyout", str(key), "-out", str(cert), "-subj", "/CN=localhost"),
+            *("-addext", "subjectAltName=IP:127.0.0.1"),
+        ],
+        check=True,
+        capture_output=True,
+        timeout=60,
+    )
+    server, _ = create_server(
+        "127.0.0.1:0", tls_cert=cert.read_bytes(), tls_key=key.read_bytes(), http="0"
+    )
+    server.start()
+    try:
+        url = server.dashboard.url
+        assert url.startswith("https://127.0.0.1:")
+        context = ssl.create_default_context(cafile=str(cert))
+        with urllib.request.urlopen(url, context=context, timeout=10) as response:
+            assert response.status == 200
+    finally:
+        server.stop()
+
+
+def test_packed_arrays_round_trip() -> None:
+    values = np.array([0.5, -150.25, 350.0, 1e-3])
+    spec = packed(values)
+    assert spec["dtype"] == "f4" and isinstance(spec["bdata"], str)
+    np.testing.assert_allclose(unpacked(spec), values, rtol=1e-6)

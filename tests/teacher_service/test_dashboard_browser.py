@@ -167,7 +167,8 @@ def test_pages_draw_and_update_live_in_chromium(
     _wait(browser, f"return document.getElementById('episodes').textContent === '{before + 40}'")
     assert browser.execute_script("return window.noReload") == "still here"
     assert browser.execute_script("return performance.getEntriesByType('navigation').length") == 1
-    _wait(browser, "return document.getElementById('part-tasks').data[0].x.length === 260")
+    points = "#part-tasks .scatterlayer .trace:first-child .point"
+    _wait(browser, f"return document.querySelectorAll('{points}').length === 260")
     _shoot(browser, tmp_path, "dashboard-student")
 
     browser.get(url + "students/toy/again-r.s0")
