@@ -9,15 +9,18 @@ from typing import Any
 
 import numpy as np
 
+from teacher_service.teachers.adr import ADRTeacher
 from teacher_service.teachers.again import AGAINPoolTeacher, AGAINRewardTeacher, AGAINTimeTeacher
 from teacher_service.teachers.alp_gmm import ALPGMMTeacher
 from teacher_service.teachers.base import Teacher
 from teacher_service.teachers.classroom_again import ClassroomAGAINTeacher
+from teacher_service.teachers.covar_gmm import CovarGMMTeacher
 from teacher_service.teachers.hyperparameters import check_hyperparameters
 from teacher_service.teachers.niches import INPoolTeacher, INRewardTeacher, INTimeTeacher
 from teacher_service.teachers.oracle import OracleTeacher
 from teacher_service.teachers.prior import Prior
 from teacher_service.teachers.random_teacher import RandomTeacher
+from teacher_service.teachers.riac import RIACTeacher
 from teacher_service.teachers.task_space import PAPER_REWARD_RANGE
 
 __all__ = [
@@ -120,6 +123,10 @@ register_teacher(AGAINPoolTeacher, SECOND_RUN, (4, 5))
 register_teacher(AGAINTimeTeacher, SECOND_RUN, (2, 3))
 register_teacher(AGAINRewardTeacher, SECOND_RUN, (0, 1))
 register_teacher(ClassroomAGAINTeacher, CLASSROOM, (15, 16))
+# TeachMyAgent's baselines (Romac et al. 2021), slots assigned in issue 23.
+register_teacher(ADRTeacher, BASELINE, (17,))
+register_teacher(CovarGMMTeacher, BASELINE, (18,))
+register_teacher(RIACTeacher, BASELINE, (19,))
 TEACHER_NAMES: tuple[str, ...] = tuple(TEACHERS)
 """The teachers registered when this module was imported (see :func:`register_teacher`)."""
 

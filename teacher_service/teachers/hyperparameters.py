@@ -176,6 +176,25 @@ HYPERPARAMETERS: dict[str, Hyperparameter] = {
     "reward_threshold": Hyperparameter("float"),
     "easy_corner": Hyperparameter("unit_point", optional=True),
     "hard_corner": Hyperparameter("unit_point", optional=True),
+    # TeachMyAgent's ADR (docs/teachers-in-detail.md, "ADR")
+    "step_size": Hyperparameter("float", low=0.0, low_open=True),
+    "max_reward_threshold": Hyperparameter("float"),
+    "min_reward_threshold": Hyperparameter("float"),  # above the max: refused by ADR
+    "boundary_sampling_p": _probability(),
+    "queue_len": _int(1, _MEMORY),
+    "initial_point": Hyperparameter("unit_point", optional=True),
+    "scale_reward": _FLAG,  # ADR, Covar-GMM, RIAC: TeachMyAgent's --scale_reward
+    # TeachMyAgent's Covar-GMM (and rho, fit_rate, min/max_components, em_max_iter, ...)
+    "nb_bootstrap": Hyperparameter("int", low=1, high=_LONG, optional=True),
+    "absolute_lp": _FLAG,
+    # TeachMyAgent's RIAC: a region holds up to max_region_size + 1 pairs, and each split
+    # partitions them once per attempt
+    "max_region_size": _int(2, 10_000),
+    "alp_window_size": Hyperparameter("int", low=2, high=_MEMORY, optional=True),
+    "nb_split_attempts": _int(1, 1_000),
+    "min_region_size": Hyperparameter("int", low=0, high=_MEMORY, optional=True),
+    "min_dims_range_ratio": Hyperparameter("float", low=0.0, high=1.0, noun="a fraction"),
+    "discard_ratio": Hyperparameter("float", low=0.0, high=1.0, low_open=True, noun="a fraction"),
 }
 """Every teacher hyperparameter by name (the same name means the same thing everywhere)."""
 

@@ -58,7 +58,7 @@ def new_baseline():
 def test_a_new_teacher_takes_a_new_slot_and_moves_no_one(new_baseline):
     condition = parse_condition(new_baseline.name)
     assert condition == Condition(new_baseline.name) and not condition.is_second_run
-    assert condition.seed_slot == 17
+    assert condition.seed_slot == new_baseline.seed_slots[0]  # the first free slot
     for preset in sorted(PINNED):
         assert _seeds(preset) == PINNED[preset]
 
@@ -69,8 +69,10 @@ def test_registrations_are_checked(new_baseline):
 
     with pytest.raises(ValueError, match="registered already"):
         register_teacher(_NewBaseline, BASELINE, (40,))
-    with pytest.raises(ValueError, match=r"taken: 17 by 'test-new-baseline'.*next free slot is 18"):
-        register_teacher(Again, BASELINE, (17,))
+    slot = new_baseline.seed_slots[0]
+    taken = rf"taken: {slot} by 'test-new-baseline'.*next free slot is {slot + 1}"
+    with pytest.raises(ValueError, match=taken):
+        register_teacher(Again, BASELINE, (slot,))
     with pytest.raises(ValueError, match="owns 2 seed slot"):
         register_teacher(Again, SECOND_RUN, (40,))
     with pytest.raises(ValueError, match="takes a 'prior' argument"):

@@ -34,14 +34,15 @@ def test_condition_spellings():
 
 
 def test_table_one_has_the_papers_fifteen_conditions_after_classroom_teaching():
-    assert len(CONDITION_ORDER) == 17
+    assert len(CONDITION_ORDER) == len(SEED_ORDER) >= 17  # and teachers registered later
     assert CONDITION_ORDER[:3] == (
         Condition("classroom-again"),
         Condition("classroom-again", mismatched=True),
         Condition("again-r"),
     )
     # Seeds follow SEED_ORDER: the paper's conditions first, in their old places.
-    assert SEED_ORDER[:15] == CONDITION_ORDER[2:] and SEED_ORDER[15:] == CONDITION_ORDER[:2]
+    assert SEED_ORDER[:15] == CONDITION_ORDER[2:17] and SEED_ORDER[15:17] == CONDITION_ORDER[:2]
+    assert SEED_ORDER[17:] == CONDITION_ORDER[17:]  # later teachers: by slot, after them
 
 
 def test_classroom_conditions_parse_and_a_study_round_trips():

@@ -42,6 +42,8 @@ def build(name, prior, seed=7):
         }
     if name == "oracle":
         extra = {"reward_threshold": 0.5, "window": 20}
+    if name == "adr":  # thresholds these [0, 1.5] returns cross (the default 180 is raw walker)
+        extra = {"max_reward_threshold": 0.3, "min_reward_threshold": 0.05}
     return make_teacher(name, LOW, HIGH, seed, TOY_REWARDS, **extra)
 
 
@@ -206,6 +208,9 @@ def test_paper_defaults_are_named_hyperparameters():
         "again-t",
         "again-r",
         "classroom-again",
+        "adr",
+        "covar-gmm",
+        "riac",
     }
 
 
