@@ -10,7 +10,8 @@
 3. mark the stages whose run folders show them finished as done (resume), then loop:
    fill every free slot with the best ready stage (:class:`~orchestration.scheduler.
    Scheduler`), add the run's student to the teacher service when it first starts
-   (second runs upload the first run's exported K/2 prior), start a
+   (second runs upload the first run's exported K/2 prior, with a warning when their
+   teacher keeps nothing of it: :mod:`orchestration.priors`), start a
    :class:`~student_worker.worker.StudentWorker` actor for it (Ray restarts a dead one
    and retries the call, which resumes from the run folder), and collect what finished;
 4. write ``results.json`` and ``results.md``, stop what it started.
@@ -43,6 +44,7 @@ from orchestration.classroom_study import learner_of_kind
 from orchestration.folder_report import load_folder
 from orchestration.graph import Run, RunGraph, Stage, build_run_graph
 from orchestration.layout import ExperimentFolder
+from orchestration.priors import EmptyPrior, empty_prior
 from orchestration.progress import Progress, Snapshot
 from orchestration.results import stage_done, summarise
 from orchestration.scheduler import Scheduler
@@ -107,6 +109,8 @@ class ExperimentOutcome:
     summary: dict[str, Any] = field(default_factory=dict)
     table: str = ""
     out: Path | None = None
+    empty_priors: list[EmptyPrior] = field(default_factory=list)
+    """Second runs started by this call whose teacher kept nothing of their prior."""
 
     @property
     def ok(self) -> bool:
@@ -222,13 +226,17 @@ def _teacher_hyperparameters(spec: ExperimentSpec, run: Run) -> dict[str, Any]:
 
 def _ensure_student(
     teacher: _Teacher, spec: ExperimentSpec, run: Run, out: ExperimentFolder
-) -> None:
+) -> EmptyPrior | None:
+    """Add ``run``'s student unless the service has it; for a second run, say whether
+    its teacher keeps nothing of the prior (it then runs as another teacher under the
+    condition's label, which the caller must say aloud)."""
     from teacher_service.errors import AlreadyExistsError
     from teacher_service.models import AssessmentPlan
 
-    prior = None
+    prior, empty = None, None
     if run.prior_from is not None:
         prior = out.run(run.prior_from).read_prior()
+        empty = empty_prior(spec, run, prior)
     study, plan, from_pool = spec.classroom, None, None
     if study is not None and (run.elder or run.condition.is_classroom):
         # Elders join the pool with their final assessment; a classroom-again student's
@@ -258,6 +266,7 @@ def _ensure_student(
                 f"student {run.run_id!r} exists in the teacher service with another teacher "
                 f"({info.teacher.algorithm}, seed {info.teacher.seed})"
             ) from None
+    return empty
 
 
 def _threads(spec: ExperimentSpec) -> int:
@@ -476,11 +485,15 @@ def _drive(
         )
 
     relaunched: dict[str, int] = {}  # stage key -> fresh actors after a lost one
+    empty_priors: dict[str, EmptyPrior] = {}  # run id -> its notice, said once
 
     def launch(stage: Stage, fresh: bool = False) -> None:
         run = graph.runs[stage.run_id]
         _write_run_json(out, run)
-        _ensure_student(teacher, spec, run, out)
+        empty = _ensure_student(teacher, spec, run, out)
+        if empty is not None and run.run_id not in empty_priors:
+            empty_priors[run.run_id] = empty
+            progress.event(empty.notice())
         config = _worker_config(spec, run, options, teacher.address, out)
         if idle and not fresh:
             actor = idle.pop()
@@ -574,4 +587,5 @@ def _drive(
         summary=summary,
         table=table,
         out=out.path,
+        empty_priors=list(empty_priors.values()),
     )

@@ -18,10 +18,10 @@ from matplotlib.figure import Figure
 from orchestration.drawing import CurriculumPanel, save_curricula
 from orchestration.folder_report import FolderReport
 from orchestration.graph import Run
+from orchestration.priors import delta_lp
 from orchestration.spec import FIRST_RUN, SEED_ORDER, Condition
 from orchestration.statistics import sem
 from student_worker.kinds import student_kind
-from teacher_service.teachers import teacher_hyperparameters
 from teacher_service.teachers.base import gaussian_views
 
 __all__ = [
@@ -32,6 +32,7 @@ __all__ = [
     "final_boxes",
     "learning_curves",
     "pick_seed",
+    "recent_tasks_label",
 ]
 
 CURVE_AXIS_NOTE = (
@@ -194,9 +195,7 @@ def pick_seed(report: FolderReport, seed: int | None = None) -> int | None:
 
 
 def _delta_lp(report: FolderReport, algorithm: str) -> float:
-    default = teacher_hyperparameters(algorithm).get("delta_lp", 0.1)
-    overrides = report.spec.teacher_hyperparameters.get(algorithm, {})
-    return float(overrides.get("delta_lp", default))
+    return delta_lp(report.spec, algorithm)
 
 
 def _tasks(rows: list[dict[str, object]]) -> np.ndarray:
@@ -206,6 +205,14 @@ def _tasks(rows: list[dict[str, object]]) -> np.ndarray:
     if len(tasks) > _MAX_POINTS:  # keep the scatter readable and the PNG small
         tasks = tasks[np.linspace(0, len(tasks) - 1, _MAX_POINTS).astype(int)]
     return tasks
+
+
+def recent_tasks_label(episodes: int, shown: int) -> str:
+    """The legend of a fit's scatter: the episodes it really holds (a walker's K/2 may
+    hold a few dozen, fewer than the window asked for), and how many of them are drawn
+    when there are more than :data:`_MAX_POINTS`."""
+    last = "the last episode" if episodes == 1 else f"the last {episodes} episodes"
+    return f"{shown} of the tasks of {last}" if shown < episodes else f"tasks of {last}"
 
 
 def curriculum(report: FolderReport, seed: int, folder: Path, prefix: str = "") -> list[Path]:
@@ -218,13 +225,16 @@ def curriculum(report: FolderReport, seed: int, folder: Path, prefix: str = "") 
     prior = first_folder.read_prior()
     names, low, high = student_kind(report.spec.student).task_space
     journal = first_folder.read_journal()
-    window = max(50, report.spec.half // 10)
+    # In episodes: a tenth of the first run's K/2 episodes (not of K/2 itself, which is
+    # in env steps for a walker), at least 50.
+    window = max(50, prior.episodes // 10)
     panels: list[CurriculumPanel] = []
     if prior.gmms:
         picks = sorted({round(i) for i in np.linspace(0, len(prior.gmms) - 1, _MOMENTS)})
         for i in picks:
             gmm = prior.gmms[i]
             recent = [r for r in journal if gmm.episode - window < int(r["n"]) <= gmm.episode]
+            tasks = _tasks(recent)
             panels.append(
                 CurriculumPanel(
                     title=f"first run (ALP-GMM), fit {i + 1}/{len(prior.gmms)} "
@@ -233,8 +243,8 @@ def curriculum(report: FolderReport, seed: int, folder: Path, prefix: str = "") 
                     low=low,
                     high=high,
                     names=names,
-                    recent_tasks=_tasks(recent),
-                    tasks_label=f"tasks of the last {window} episodes",
+                    recent_tasks=tasks,
+                    tasks_label=recent_tasks_label(len(recent), len(tasks)),
                 )
             )
     second = [c for c in report.spec.ordered_conditions() if c.is_second_run]
@@ -242,10 +252,15 @@ def curriculum(report: FolderReport, seed: int, folder: Path, prefix: str = "") 
     niches = prior.niches(shown_delta)
     pool = niches.pool()
     in_views = gaussian_views(pool) if pool is not None else ()
+    title = (
+        f"IN list C: {len(niches)} of {len(prior.gmms)} GMMs, {len(in_views)} "
+        f"Gaussians with LP > delta_LP = {shown_delta:g}"
+    )
+    if not in_views:  # said in words too: the second runs had no expert curriculum
+        title = f"IN list C: empty (no Gaussian of {len(prior.gmms)} GMMs has LP > {shown_delta:g})"
     panels.append(
         CurriculumPanel(
-            title=f"IN list C: {len(niches)} of {len(prior.gmms)} GMMs, {len(in_views)} "
-            f"Gaussians with LP > delta_LP = {shown_delta:g}",
+            title=title,
             gaussians=in_views,
             low=low,
             high=high,

@@ -20,6 +20,7 @@ import numpy as np
 
 from orchestration.graph import Run, RunGraph, build_run_graph
 from orchestration.layout import ExperimentFolder
+from orchestration.priors import EmptyPrior, empty_priors
 from orchestration.results import stage_done, summarise
 from orchestration.spec import ExperimentSpec, spec_from_dict
 from student_worker.run_folder import RunFolder
@@ -42,6 +43,9 @@ class FolderReport:
     missing: dict[str, dict[int, int]] = field(default_factory=dict)
     """Condition label -> seed id -> budget units spent (0: not started), for every
     reported run that has not finished."""
+    empty_priors: list[EmptyPrior] = field(default_factory=list)
+    """Second runs whose teacher kept no Gaussian of their first run's prior (they ran
+    as something else under their condition's label: :mod:`orchestration.priors`)."""
 
     @property
     def name(self) -> str:
@@ -86,4 +90,5 @@ def load_folder(out: str | Path) -> FolderReport:
         summary.get(label, {}).pop(str(run.seed_id), None)
         used = folder.run(run.run_id).used()
         missing.setdefault(label, {})[run.seed_id] = used
-    return FolderReport(folder.path, spec, graph, finished, summary, missing)
+    empty = empty_priors(spec, graph, folder)
+    return FolderReport(folder.path, spec, graph, finished, summary, missing, empty)

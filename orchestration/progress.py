@@ -13,8 +13,8 @@ import math
 import shutil
 import sys
 import time
-from dataclasses import dataclass, field
 from collections.abc import Callable
+from dataclasses import dataclass, field
 from typing import TextIO
 
 __all__ = ["Progress", "Snapshot", "format_duration"]

@@ -4,7 +4,8 @@
 calls. It reads the folders (:func:`orchestration.folder_report.load_folder`: finished
 runs only, the others listed as missing, with how far they got), builds Table 1
 (:mod:`orchestration.table`) and draws the figures (:mod:`orchestration.figures`) as PNG
-next to ``report.md``.
+next to ``report.md``. Second runs whose teacher kept nothing of their prior are named
+under the table, in words: their rows carry a label they did not run as.
 """
 
 from __future__ import annotations
@@ -24,6 +25,7 @@ __all__ = [
     "FolderReport",
     "Table",
     "build_table",
+    "empty_prior_lines",
     "format_report_table",
     "load_folder",
     "missing_lines",
@@ -78,6 +80,29 @@ def _missing_text(reports: list[FolderReport]) -> list[str]:
         )
         lines += [f"  - {line}" for line in missing_lines(report)]
     return lines
+
+
+def empty_prior_lines(report: FolderReport) -> list[str]:
+    """One sentence per second run that ran with an empty expert curriculum."""
+    return [
+        f"`{e.run_id}` ({e.label}, seed {e.seed_id}) ran with an empty expert curriculum: "
+        f"none of the {e.gmms} GMMs that `{e.prior_from}` fitted by K/2 has a Gaussian with "
+        f"LP > delta_LP = {e.delta_lp:g}, so its teacher had no IN list to follow and ran as "
+        f"{e.ran_as}. For this seed, Table 1's {e.label} row holds that teacher's result, "
+        f"not {e.label}'s."
+        for e in report.empty_priors
+    ]
+
+
+def _empty_prior_text(reports: list[FolderReport]) -> list[str]:
+    lines = []
+    for report in reports:
+        where = f" of `{report.name}`" if len(reports) > 1 else ""
+        sentences = empty_prior_lines(report)
+        if sentences:
+            lines.append(f"**Empty priors{where}.**\n")
+            lines += [f"- {sentence}" for sentence in sentences]
+    return [*lines, ""] if lines else []
 
 
 @dataclass(frozen=True)
@@ -153,6 +178,7 @@ def write_report(
         f"# Report: {title}\n",
         "## Table 1\n",
         format_report_table(table, "md") + "\n",
+        *_empty_prior_text(reports),
         *["\n".join(classroom_lines(r)) + "\n" for r in reports if r.spec.classroom],
         "## Runs\n",
         "\n".join(_missing_text(reports)) + "\n",

@@ -5,8 +5,11 @@ default-walker and a short-walker experiment), and with a single folder a second
 at K/2; walker folders add their mean test return at each run's start and at K (progress shows
 in returns long before tasks are mastered). Cells are mean ± population std over the finished seeds,
 marked ``*`` / ``-`` by Welch's t-test against ALP-GMM of the same column
-(:mod:`orchestration.statistics`). ``classroom run`` writes it to ``results.md``,
-``classroom report`` into ``report.md`` and to stdout (markdown, CSV or LaTeX).
+(:mod:`orchestration.statistics`). A second-run row some of whose seeds got an empty
+expert curriculum (no Gaussian above delta_LP, :mod:`orchestration.priors`) carries a
+footnote that says what those seeds ran as, since under that label they were not that
+teacher (markdown only). ``classroom run`` writes it to ``results.md``, ``classroom
+report`` into ``report.md`` and to stdout (markdown, CSV or LaTeX).
 """
 
 from __future__ import annotations
@@ -14,7 +17,7 @@ from __future__ import annotations
 import csv
 import io
 import math
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 
 from orchestration.folder_report import FolderReport
 from orchestration.spec import CONDITION_ORDER, FIRST_RUN
@@ -33,6 +36,8 @@ class Table:
     columns: tuple[str, ...]
     rows: tuple[str, ...]
     cells: tuple[tuple[Cell, ...], ...]
+    notes: dict[str, str] = field(default_factory=dict)
+    """Row label -> footnote (the seeds whose prior was empty, and what they ran as)."""
 
 
 def _column_title(report: FolderReport, at_half: bool, several: bool) -> str:
@@ -79,7 +84,26 @@ def build_table(reports: list[FolderReport], half_column: bool = True) -> Table:
             against = None if label == FIRST_RUN or reference.size == 0 else reference
             row.append(cell(values, against))
         cells.append(tuple(row))
-    return Table(tuple(columns), rows, tuple(cells))
+    return Table(tuple(columns), rows, tuple(cells), _empty_prior_notes(reports, several))
+
+
+def _empty_prior_notes(reports: list[FolderReport], several: bool) -> dict[str, str]:
+    """Per row label, the footnote naming its seeds that ran with an empty prior: their
+    cells are not that teacher's, and a reader of the table alone must be told."""
+    parts: dict[str, list[str]] = {}
+    for report in reports:
+        by: dict[tuple[str, float, str], list[int]] = {}
+        for empty in report.empty_priors:
+            by.setdefault((empty.label, empty.delta_lp, empty.ran_as), []).append(empty.seed_id)
+        for (label, delta, ran_as), seeds in by.items():
+            where = f"{report.name}, " if several else ""
+            noun = "seed" if len(seeds) == 1 else "seeds"
+            which = ", ".join(str(s) for s in sorted(seeds))
+            parts.setdefault(label, []).append(
+                f"prior empty ({where}{noun} {which} of {len(report.spec.seeds)}): no Gaussian "
+                f"of the first run's GMMs has LP > delta_LP = {delta:g}, so it ran as {ran_as}"
+            )
+    return {label: "; ".join(texts) for label, texts in parts.items()}
 
 
 LEGEND = (
@@ -109,10 +133,14 @@ def format_report_table(table: Table, fmt: str = "md") -> str:
         head = "| condition | " + " | ".join(f"{c} | seeds" for c in table.columns) + " |"
         rule = "|---|" + "---|---|" * len(table.columns)
         lines = [head, rule]
+        noted = [label for label in table.rows if label in table.notes]
+        marks = {label: f"[{i}]" for i, label in enumerate(noted, start=1)}
         for label, row in zip(table.rows, table.cells, strict=True):
             parts = " | ".join(f"{c.text()} | {c.n}" for c in row)
-            lines.append(f"| {label} | {parts} |")
-        return "\n".join([*lines, "", _legend(table)])
+            mark = f" {marks[label]}" if label in marks else ""
+            lines.append(f"| {label}{mark} | {parts} |")
+        notes = [f"{marks[label]} {label}: {table.notes[label]}." for label in noted]
+        return "\n".join([*lines, "", _legend(table), *(["", *notes] if notes else [])])
     if fmt == "csv":
         buffer = io.StringIO()
         writer = csv.writer(buffer, lineterminator="\n")

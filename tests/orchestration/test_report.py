@@ -58,7 +58,8 @@ def test_report_has_every_condition_and_every_figure(finished, tmp_path):
     assert main(["report", str(out)]) == 0
     text = (out / "report.md").read_text()
     for label in CONDITIONS:
-        assert re.search(rf"^\| {re.escape(label)} \| \d", text, re.MULTILINE), label
+        # A second run whose prior came out empty carries a footnote mark ("again-r [1]").
+        assert re.search(rf"^\| {re.escape(label)}( \[\d\])? \| \d", text, re.MULTILINE), label
     for name in FIGURES:
         path = out / "figures" / name
         assert path.stat().st_size > 5000, name
