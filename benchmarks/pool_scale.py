@@ -1,6 +1,7 @@
 """Classroom teaching with a large pool: AddStudent, restart, store size, the event loop.
 
     .venv/bin/python benchmarks/pool_scale.py                 # 1k / 3k / 10k elders
+    .venv/bin/python benchmarks/pool_scale.py --against ../before   # and an older checkout
     .venv/bin/python benchmarks/pool_scale.py --sizes 50 200 --students 2 --returns 10000
 
 Issue 26: a pool of thousands of elders (Meta-ACL's AGAIN, docs/classroom-teaching.md)
@@ -8,17 +9,16 @@ stalled the service. Per pool size, in a fresh process each (its peak memory is 
 
 1. A classroom whose pool holds N elders. Training N elders through the service would
    take hours, so their pool rows are written straight into the store, as the service
-   writes them (:func:`teacher_service.testing.store_pool`): each has a synthetic but
+   writes them (``Store.op_join_pool`` of ``Elder.to_dict()``): each has a synthetic but
    realistic prior (``--gmms`` GMMs of 2-3 Gaussians over a 2-D task space, LPs spread
-   around the 0.2 threshold; about 4 kB of JSON, issue 26's were 3.2 kB), a 4 x 4 pre-test and
-   a final profile (:func:`teacher_service.testing.synthetic_elder`). The registry is
-   then opened on that file, as a restart would.
+   around the 0.2 threshold; about 4 kB of JSON, issue 26's were 3.2 kB), a 4 x 4
+   pre-test and a final profile (:func:`teacher_service.testing.synthetic_elder`). The
+   registry is then opened on that file, as a restart would.
 2. ``--students`` classroom-again students added one after the other, each freezing the
    whole pool; the time of each AddStudent and the longest the registry's event loop
    went without running a 5 ms ticker meanwhile ("loop stall": every other request of
    the service waits that long).
-3. The store's size (database + WAL) before and after those students: what each one
-   adds.
+3. The store's size (database + WAL) before and after those students: what each adds.
 4. A restart: opening the store and the registry until it can serve (lazy), then the
    background preload of every student.
 5. Peak resident memory of the process (``ru_maxrss``).
@@ -26,8 +26,12 @@ stalled the service. Per pool size, in a fresh process each (its peak memory is 
 Then, once, the PRETEST and the FINAL assessment of ``--returns`` returns (a 700 x 700
 pre-test grid) of an ALP-GMM student that joins the pool, and their loop stalls.
 
-AddStudent times are also given as the ratio to the smallest size in the same run (the
-time per elder should stay flat). Absolute times depend on the machine (printed first).
+``--against DIR`` measures another checkout too (an earlier commit's ``git worktree`` or
+``git archive``), with this file's code driving it through the registry API both share,
+size by size, alternating with this one: on a shared machine the load moves, and both
+meet the same. The elders are made once, here, and written by each checkout's own store.
+AddStudent times are also given as the ratio to the smallest size in the same run. Absolute
+times depend on the machine (printed first) and on its load.
 """
 
 from __future__ import annotations
@@ -49,7 +53,14 @@ from typing import Any, TypeVar
 import numpy as np
 
 ROOT = Path(__file__).resolve().parents[1]
-sys.path.insert(0, str(ROOT))
+
+
+def _code_root(argv: list[str]) -> Path:
+    """The checkout whose code a measurement runs (``--code DIR`` of a child process)."""
+    return Path(argv[argv.index("--code") + 1]) if "--code" in argv else ROOT
+
+
+sys.path.insert(0, str(_code_root(sys.argv)))
 
 from teacher_service.loop_thread import LoopThread  # noqa: E402
 from teacher_service.models import (  # noqa: E402
@@ -60,7 +71,6 @@ from teacher_service.models import (  # noqa: E402
 )
 from teacher_service.registry import Registry  # noqa: E402
 from teacher_service.store import Store  # noqa: E402
-from teacher_service.testing import store_pool, synthetic_elder  # noqa: E402
 
 T = TypeVar("T")
 
@@ -91,7 +101,7 @@ class Ticker:
 
     def stop(self) -> float:
         self._stop = True
-        self._done.result(10)
+        self._done.result(60)
         return self.worst
 
 
@@ -118,27 +128,39 @@ def db_bytes(db: str) -> int:
     return sum(os.path.getsize(p) for p in (db, db + "-wal") if os.path.exists(p))
 
 
-def seed_pool(db: str, elders: int, gmms: int) -> None:
-    """A classroom whose pool holds ``elders`` rows (module docstring, 1)."""
+def make_elders(path: str, elders: int, gmms: int) -> None:
+    """The synthetic elders of one size, a JSON line each (kind, ``Elder.to_dict()``)."""
+    from teacher_service.testing import synthetic_elder
+
+    rng = np.random.default_rng(0)
+    with open(path, "w") as out:
+        for i in range(elders):
+            elder = synthetic_elder(rng, f"elder-{i}", LOW, HIGH, REWARDS, GRID, PRETRAIN, gmms)
+            out.write(json.dumps([KINDS[i % len(KINDS)], elder.to_dict()]) + "\n")
+
+
+def seed_pool(db: str, elders_file: str) -> None:
+    """A classroom whose pool holds the elders of ``elders_file`` (module docstring, 1)."""
     service = Service(db)
     service.call(service.registry.create_classroom(ClassroomSpec(ROOM, (), LOW, HIGH, REWARDS)))
     service.close()
-    rng = np.random.default_rng(0)
-    rows = [
-        (
-            KINDS[i % len(KINDS)],
-            synthetic_elder(rng, f"elder-{i}", LOW, HIGH, REWARDS, GRID, PRETRAIN, gmms),
-        )
-        for i in range(elders)
-    ]
-    store_pool(db, ROOM, rows)
+    store = Store(db)
+    with open(elders_file) as lines:
+        rows = [json.loads(line) for line in lines]
+    for start in range(0, len(rows), 500):
+        ops = [
+            Store.op_join_pool(ROOM, i, elder["name"], kind, elder["prior"]["episodes"], elder)
+            for i, (kind, elder) in enumerate(rows[start : start + 500], start)
+        ]
+        store.write(ops)
+    store.close()
 
 
-def one_size(elders: int, students: int, gmms: int) -> dict[str, Any]:
+def one_size(elders_file: str, students: int) -> dict[str, Any]:
     """Steps 1-5 of the module docstring for one pool size."""
     with tempfile.TemporaryDirectory() as tmp:
         db = str(Path(tmp) / "pool.db")
-        seed_pool(db, elders, gmms)
+        seed_pool(db, elders_file)
         service = Service(db)
         size_before = db_bytes(db)
         adds, stalls = [], []
@@ -163,7 +185,6 @@ def one_size(elders: int, students: int, gmms: int) -> dict[str, Any]:
         assert loaded == students, loaded
         service.close()
     return {
-        "elders": elders,
         "add_s": adds,
         "stall_s": stalls,
         "store_before": size_before,
@@ -175,7 +196,8 @@ def one_size(elders: int, students: int, gmms: int) -> dict[str, Any]:
 
 
 def final_assessment(returns: int) -> dict[str, Any]:
-    """The loop stall of a FINAL assessment of ``returns`` returns that joins the pool."""
+    """The loop stalls of a PRETEST and a FINAL assessment of ``returns`` returns (the
+    FINAL joins the pool)."""
     grid = math.isqrt(returns)
     with tempfile.TemporaryDirectory() as tmp:
         db = str(Path(tmp) / "final.db")
@@ -206,18 +228,47 @@ def final_assessment(returns: int) -> dict[str, Any]:
     return {"returns": grid * grid, **result}
 
 
-def _child(args: list[str]) -> dict[str, Any]:
-    """Run one measurement in a fresh process (its own peak memory); its JSON result."""
+def _child(code: Path, args: list[str]) -> dict[str, Any]:
+    """One measurement in a fresh process, on ``code``'s checkout; its JSON result."""
     out = subprocess.run(
-        [sys.executable, __file__, *args], capture_output=True, text=True, check=False
+        [sys.executable, __file__, *args, "--code", str(code)],
+        capture_output=True,
+        text=True,
+        check=False,
     )
     if out.returncode != 0:
-        raise SystemExit(f"the measurement {args} failed:\n{out.stdout}\n{out.stderr}")
+        raise SystemExit(f"the measurement {args} on {code} failed:\n{out.stdout}\n{out.stderr}")
     return dict(json.loads(out.stdout.strip().splitlines()[-1]))
 
 
 def _ms(seconds: float) -> str:
     return f"{seconds * 1000:,.0f} ms" if seconds < 10 else f"{seconds:,.1f} s"
+
+
+def _table(name: str, sizes: list[int], rows: list[dict[str, Any]]) -> None:
+    print(f"\n{name}\n")
+    print(
+        "| elders | AddStudent first | AddStudent later | x smallest | loop stall (worst) "
+        "| store before | + per student | restart to serving | preload all | peak RSS |"
+    )
+    print("|---:|---:|---:|---:|---:|---:|---:|---:|---:|---:|")
+    reference = rows[0]["add_s"][0]
+    for elders, row in zip(sizes, rows, strict=True):
+        adds = row["add_s"]
+        later = sum(adds[1:]) / len(adds[1:]) if len(adds) > 1 else float("nan")
+        per_student = (row["store_after"] - row["store_before"]) / max(1, len(adds))
+        print(
+            f"| {elders:,} | {_ms(adds[0])} | {_ms(later)} | {adds[0] / reference:.1f}x "
+            f"| {_ms(max(row['stall_s']))} | {row['store_before'] / 1e6:.1f} MB "
+            f"| {per_student / 1e6:.3f} MB | {_ms(row['restart_s'])} "
+            f"| {_ms(row['preload_s'])} | {row['peak_rss_mb']:.0f} MB |"
+        )
+    if len(rows) > 1:
+        first, last = rows[0]["add_s"][0], rows[-1]["add_s"][0]
+        print(
+            f"AddStudent at {sizes[-1]:,} vs {sizes[0]:,} elders: {last / first:.1f}x for "
+            f"{sizes[-1] / sizes[0]:.0f}x the elders"
+        )
 
 
 def main(argv: list[str] | None = None) -> int:
@@ -233,11 +284,13 @@ def main(argv: list[str] | None = None) -> int:
         "measured 10**6; the service's 16 MiB message limit now refuses a plan with more "
         "than 724**2 tasks in 2-D",
     )
-    parser.add_argument("--one", type=int, help=argparse.SUPPRESS)
+    parser.add_argument("--against", type=Path, help="another checkout, measured alike")
+    parser.add_argument("--code", type=Path, default=ROOT, help=argparse.SUPPRESS)
+    parser.add_argument("--one", help=argparse.SUPPRESS)
     parser.add_argument("--final-only", action="store_true", help=argparse.SUPPRESS)
     args = parser.parse_args(argv)
     if args.one is not None:
-        print(json.dumps(one_size(args.one, args.students, args.gmms)))
+        print(json.dumps(one_size(args.one, args.students)))
         return 0
     if args.final_only:
         print(json.dumps(final_assessment(args.returns)))
@@ -245,50 +298,43 @@ def main(argv: list[str] | None = None) -> int:
 
     from student_worker.hardware import describe
 
-    print(f"CPU: {describe()}")
+    print(f"CPU: {describe()}; load average {os.getloadavg()[0]:.1f} at the start")
     print(
         f"pool: 2-D tasks, {args.gmms} GMMs of 2-3 Gaussians per elder, {GRID}x{GRID} "
         f"pre-test; {args.students} classroom-again students, each freezing the whole pool"
     )
-    rows = [
-        _child(["--one", str(n), "--students", str(args.students), "--gmms", str(args.gmms)])
-        for n in args.sizes
-    ]
-    print()
-    print(
-        "| elders | AddStudent first | AddStudent later | x smallest | loop stall (worst) "
-        "| store before | + per student | restart to serving | preload all | peak RSS |"
-    )
-    print("|---:|---:|---:|---:|---:|---:|---:|---:|---:|---:|")
-    reference = rows[0]["add_s"][0]
-    for row in rows:
-        adds = row["add_s"]
-        later = sum(adds[1:]) / len(adds[1:]) if len(adds) > 1 else float("nan")
-        ratio = adds[0] / reference
-        per_student = (row["store_after"] - row["store_before"]) / max(1, len(adds))
-        print(
-            f"| {row['elders']:,} | {_ms(adds[0])} | {_ms(later)} | {ratio:.1f}x "
-            f"| {_ms(max(row['stall_s']))} | {row['store_before'] / 1e6:.1f} MB "
-            f"| {per_student / 1e6:.3f} MB | {_ms(row['restart_s'])} "
-            f"| {_ms(row['preload_s'])} | {row['peak_rss_mb']:.0f} MB |"
-        )
-    if len(rows) > 1:
-        first, last = rows[0], rows[-1]
-        print(
-            f"AddStudent at {last['elders']:,} vs {first['elders']:,} elders: "
-            f"{last['add_s'][0] / first['add_s'][0]:.1f}x for "
-            f"{last['elders'] / first['elders']:.0f}x the elders"
-        )
-    if args.returns:
-        final = _child(["--final-only", "--returns", str(args.returns)])
-        print()
-        print("| assessment | returns | call | loop stall (worst) |")
-        print("|---|---:|---:|---:|")
-        for kind, label in (("pretest", "PRETEST"), ("final", "FINAL (joins the pool)")):
+    checkouts = {"this checkout": ROOT}
+    if args.against is not None:
+        checkouts[f"against {args.against}"] = args.against.resolve()
+    rows: dict[str, list[dict[str, Any]]] = {name: [] for name in checkouts}
+    with tempfile.TemporaryDirectory() as tmp:
+        for n in args.sizes:
+            elders = str(Path(tmp) / f"elders-{n}.jsonl")
+            make_elders(elders, n, args.gmms)
+            for name, code in checkouts.items():
+                one = ["--one", elders, "--students", str(args.students)]
+                rows[name].append(_child(code, one))
+    for name in checkouts:
+        _table(name, args.sizes, rows[name])
+    print(f"\nload average {os.getloadavg()[0]:.1f} at the end")
+    if args.against is not None:
+        ours, theirs = rows["this checkout"], rows[f"against {args.against}"]
+        print("\nthis checkout / the other, first AddStudent and restart to serving:")
+        for n, a, b in zip(args.sizes, ours, theirs, strict=True):
             print(
-                f"| {label} | {final['returns']:,} "
-                f"| {_ms(final[f'{kind}_s'])} | {_ms(final[f'{kind}_stall_s'])} |"
+                f"  {n:,} elders: AddStudent {a['add_s'][0] / b['add_s'][0]:.3f}, "
+                f"restart {a['restart_s'] / b['restart_s']:.3f}"
             )
+    if args.returns:
+        print("\n| checkout | assessment | returns | call | loop stall (worst) |")
+        print("|---|---|---:|---:|---:|")
+        for name, code in checkouts.items():
+            final = _child(code, ["--final-only", "--returns", str(args.returns)])
+            for kind, label in (("pretest", "PRETEST"), ("final", "FINAL (joins the pool)")):
+                print(
+                    f"| {name} | {label} | {final['returns']:,} "
+                    f"| {_ms(final[f'{kind}_s'])} | {_ms(final[f'{kind}_stall_s'])} |"
+                )
     return 0
 
 

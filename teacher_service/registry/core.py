@@ -130,10 +130,11 @@ class Registry:
         ranges = {cid: spec.reward_range for cid, spec in self._classrooms.items()}
         # Each pool row and each pool version is read once here, however many students
         # froze it; their rows refer to a version (issue 26).
-        self.pools = Pools(store.pool(), ranges, store.pool_versions())
+        with collector.paused():
+            self.pools = Pools(store.pool(), ranges, store.pool_versions())
+            rows = store.students(self.pools.frozen)
         self.assessments = Assessments(self.episodes, self.pools)
         self._next_key = store.next_student_key()
-        rows = store.students(self.pools.frozen)
         self.loader = Loader(store, rows, self._restore, self._install)
         self._gc_frozen = collector.freeze_loaded(self.pools.size())
         """A large pool's objects are kept out of full garbage collections (they held

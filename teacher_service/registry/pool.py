@@ -37,6 +37,7 @@ from teacher_service.models import FINAL, PRETEST, ClassroomChoice, Neighbour, P
 from teacher_service.store import Op, Store
 from teacher_service.teachers.classroom import Elder, FrozenPool, StoredPrior
 from teacher_service.teachers.classroom_again import ClassroomAGAINTeacher
+from teacher_service.teachers.prior import Prior
 from teacher_service.teachers.task_space import RewardRange
 
 if TYPE_CHECKING:
@@ -98,33 +99,37 @@ class FrozenElder:
 
 
 def freeze_elder(elder: Elder, scale: Any) -> FrozenElder:
-    """The blocking part of a join, for the registry's blocking executor: serialising
-    the elder and reading it back, and its scores. A final profile of 10**6 returns made
-    this take seconds on the event loop (issue 26)."""
-    stored = elder.to_dict()
-    frozen = Elder.from_dict(stored)
+    """The blocking part of a join, for the registry's blocking executor: the elder as
+    read back from the store, its pool row's JSON, its scores. A final profile of 10**6
+    returns made this take seconds on the event loop (issue 26); from another thread it
+    still must not hold the GIL long in one call, so no step handles a whole profile in
+    one call of more than a few milliseconds."""
+    # Profiles as float64 arrays come back from JSON exactly as they went in; the prior
+    # (small) takes the round trip itself.
+    prior = Prior.from_dict(elder.prior.to_dict())
+    frozen = Elder(
+        elder.name, prior, elder.pretest.copy(), elder.pretest_episode, elder.final.copy()
+    )
     frozen.scores(RewardRange.from_pair(scale))  # computed here, once, not on the loop
-    return FrozenElder(frozen, _json_in_pieces(stored))
+    return FrozenElder(frozen, elder_json(elder))
 
 
-_JSON_PIECE = 20_000
-"""Returns encoded per ``json.dumps`` call (about 20 ms): one call holds the GIL to its
-end, so encoding a profile of 10**6 returns in one call kept the event loop from
-running for seconds even from another thread."""
+_JSON_PIECE = 4096
+"""Returns encoded per ``json.dumps`` call (a few ms): one call holds the GIL to its end,
+and one call over 10**6 returns kept the event loop from running for seconds."""
 
 
-def _json_in_pieces(stored: dict[str, Any]) -> str:
-    """``json.dumps(stored)``, the same text, with its long profiles encoded a piece at a
+def elder_json(elder: Elder) -> str:
+    """``json.dumps(elder.to_dict())``, the same text, its profiles encoded a piece at a
     time so that the event loop's thread gets the GIL in between."""
-    long = [key for key in ("pretest", "final") if len(stored[key]) > _JSON_PIECE]
-    if not long:
-        return json.dumps(stored)
-    text = json.dumps({**stored, **{key: f"@{key}@" for key in long}})
-    for key in long:
-        values = stored[key]
+    # The dict of an elder with one-return profiles: to_dict's own keys, in its order.
+    head = Elder(elder.name, elder.prior, elder.pretest[:1], elder.pretest_episode, elder.final[:1])
+    profiles = {"pretest": elder.pretest, "final": elder.final}
+    text = json.dumps({**head.to_dict(), **{key: f"@{key}@" for key in profiles}})
+    for key, values in profiles.items():
         pieces = (
-            json.dumps(values[i : i + _JSON_PIECE])[1:-1]
-            for i in range(0, len(values), _JSON_PIECE)
+            json.dumps(values[i : i + _JSON_PIECE].tolist())[1:-1]
+            for i in range(0, values.size, _JSON_PIECE)
         )
         # Names are ids ([A-Za-z0-9._-]), so the marker is found once, where it was put.
         text = text.replace(f'"@{key}@"', "[" + ", ".join(pieces) + "]", 1)

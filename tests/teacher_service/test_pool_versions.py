@@ -16,6 +16,7 @@ import numpy as np
 
 from teacher_service.models import Assessment, ClassroomChoice, ClassroomSpec, TeacherSpec
 from teacher_service.registry import BlockingRegistry, Registry
+from teacher_service.registry.pool import elder_json, freeze_elder
 from teacher_service.store import SCHEMA_VERSION, Store
 from teacher_service.teachers.classroom import Elder, admissible
 from teacher_service.teachers.task_space import RewardRange
@@ -234,3 +235,25 @@ def test_admission_computed_once_per_elder_decides_as_the_reference_rule() -> No
             expected_ok = fin >= pre and len(elder.prior.niches(delta)) > 0
             assert (admissible(elder, delta, scale) is None) == expected_ok
             assert elder.scores(scale) == (pre, fin)
+
+
+def test_a_joining_elder_is_frozen_as_the_store_reads_it_back() -> None:
+    """Off the loop, in pieces (a profile of 10**6 returns held the GIL for seconds in one
+    ``json.dumps``): the same text as ``json.dumps(Elder.to_dict())``, and the same
+    values as ``Elder.from_dict`` of it, -0.0 included."""
+    rng = np.random.default_rng(5)
+    for grid in (1, 4, 64, 65, 200):
+        elder = synthetic_elder(rng, "e.1-x", LOW, HIGH, REWARDS, grid, PRETRAIN)
+        pretest = elder.pretest.copy()
+        pretest[0] = -0.0
+        elder = Elder(elder.name, elder.prior, pretest, PRETRAIN, elder.final)
+        text = json.dumps(elder.to_dict())
+        assert elder_json(elder) == text
+        frozen = freeze_elder(elder, REWARDS)
+        assert frozen.text == text
+        read_back = Elder.from_dict(json.loads(text))
+        assert json.dumps(frozen.elder.to_dict()) == text
+        assert frozen.elder.pretest.tobytes() == read_back.pretest.tobytes()
+        assert frozen.elder.scores(RewardRange.from_pair(REWARDS)) == read_back.scores(
+            RewardRange.from_pair(REWARDS)
+        )
