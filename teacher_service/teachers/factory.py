@@ -15,12 +15,14 @@ from teacher_service.teachers.alp_gmm import ALPGMMTeacher
 from teacher_service.teachers.base import Teacher
 from teacher_service.teachers.classroom_again import ClassroomAGAINTeacher
 from teacher_service.teachers.covar_gmm import CovarGMMTeacher
+from teacher_service.teachers.goal_gan import GoalGANTeacher
 from teacher_service.teachers.hyperparameters import check_hyperparameters
 from teacher_service.teachers.niches import INPoolTeacher, INRewardTeacher, INTimeTeacher
 from teacher_service.teachers.oracle import OracleTeacher
 from teacher_service.teachers.prior import Prior
 from teacher_service.teachers.random_teacher import RandomTeacher
 from teacher_service.teachers.riac import RIACTeacher
+from teacher_service.teachers.setter_solver import SetterSolverTeacher
 from teacher_service.teachers.task_space import PAPER_REWARD_RANGE
 
 __all__ = [
@@ -127,6 +129,9 @@ register_teacher(ClassroomAGAINTeacher, CLASSROOM, (15, 16))
 register_teacher(ADRTeacher, BASELINE, (17,))
 register_teacher(CovarGMMTeacher, BASELINE, (18,))
 register_teacher(RIACTeacher, BASELINE, (19,))
+# TeachMyAgent's GoalGAN and Setter-Solver, slots assigned in issue 23.
+register_teacher(GoalGANTeacher, BASELINE, (21,))
+register_teacher(SetterSolverTeacher, BASELINE, (22,))
 TEACHER_NAMES: tuple[str, ...] = tuple(TEACHERS)
 """The teachers registered when this module was imported (see :func:`register_teacher`)."""
 

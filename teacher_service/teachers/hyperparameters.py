@@ -195,6 +195,26 @@ HYPERPARAMETERS: dict[str, Hyperparameter] = {
     "min_region_size": Hyperparameter("int", low=0, high=_MEMORY, optional=True),
     "min_dims_range_ratio": Hyperparameter("float", low=0.0, high=1.0, noun="a fraction"),
     "discard_ratio": Hyperparameter("float", low=0.0, high=1.0, low_open=True, noun="a fraction"),
+    # TeachMyAgent's GoalGAN and Setter-Solver: an episode succeeds above this raw return
+    "success_threshold": Hyperparameter("float"),
+    # GoalGAN (docs/teachers-in-detail.md, "GoalGAN"); cost: the GAN's width and rounds
+    "state_noise_level": Hyperparameter("float", low=0.0, high=1.0, noun="a fraction"),
+    "success_distance_threshold": Hyperparameter("float", low=0.0, high=1.0, noun="a fraction"),
+    "gg_update_size": _int(1, _MEMORY),
+    "n_rollouts": _int(1, 1000),
+    "goid_lb": _probability(),
+    "goid_ub": _probability(),  # below goid_lb: refused by GoalGAN
+    "p_old": _probability(),
+    "use_pretrained_samples": _FLAG,
+    "gan_train_iters": _int(1, 10_000),
+    "gan_pretrain_iters": _int(1, 10_000),
+    "gan_generator_hidden": _int(1, 1024),
+    "gan_discriminator_hidden": _int(1, 1024),
+    # Setter-Solver (docs/teachers-in-detail.md, "Setter-Solver"): its 18 coupling networks
+    # hold ~108 * hidden**2 float64 weights, and Adam twice as many numbers again
+    "ss_update_frequency": _int(1),  # episodes
+    "setter_loss_noise_ub": Hyperparameter("float", low=0.0, high=1.0, noun="a fraction"),
+    "setter_hidden_size": _int(1, 128),
 }
 """Every teacher hyperparameter by name (the same name means the same thing everywhere)."""
 

@@ -16,6 +16,24 @@ from teacher_service.teachers import (
 from tests.teacher_service.conftest import HIGH, LOW, TOY_REWARDS, same_state
 
 FAST = {"update_rate": 100, "reward_window": 20}  # IN advances within a short test
+# GoalGAN and Setter-Solver: successes among these [0, 1.5] returns (every GoalGAN goal
+# not mastered counts as intermediate, so that its GAN trains), networks small and fast.
+NEURAL = {
+    "goal-gan": {
+        "success_threshold": 0.75,
+        "goid_lb": 0.0,
+        "gg_update_size": 20,
+        "gan_train_iters": 20,
+        "gan_pretrain_iters": 20,
+        "gan_generator_hidden": 16,
+        "gan_discriminator_hidden": 16,
+    },
+    "setter-solver": {
+        "success_threshold": 0.75,
+        "ss_update_frequency": 20,
+        "setter_hidden_size": 8,
+    },
+}
 
 
 def classroom_of(prior):
@@ -44,6 +62,7 @@ def build(name, prior, seed=7):
         extra = {"reward_threshold": 0.5, "window": 20}
     if name == "adr":  # thresholds these [0, 1.5] returns cross (the default 180 is raw walker)
         extra = {"max_reward_threshold": 0.3, "min_reward_threshold": 0.05}
+    extra.update(NEURAL.get(name, {}))
     return make_teacher(name, LOW, HIGH, seed, TOY_REWARDS, **extra)
 
 
@@ -211,6 +230,8 @@ def test_paper_defaults_are_named_hyperparameters():
         "adr",
         "covar-gmm",
         "riac",
+        "goal-gan",
+        "setter-solver",
     }
 
 
