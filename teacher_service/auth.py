@@ -112,7 +112,10 @@ def _refusing(handler: Any) -> Any:
     message = "this teacher service needs 'authorization: Bearer <token>' (missing or wrong)"
 
     async def refuse(request: Any, context: grpc.aio.ServicerContext) -> Any:
-        await context.abort(grpc.StatusCode.UNAUTHENTICATED, message)
+        # Not context.abort(): its AbortError would keep the request alive in a reference
+        # cycle until a garbage collection (see teacher_service.server._refuse).
+        context.set_code(grpc.StatusCode.UNAUTHENTICATED)
+        context.set_details(message)
 
     kinds = {
         (False, False): grpc.unary_unary_rpc_method_handler,

@@ -217,9 +217,18 @@ def add_to_pool(classroom_id: str, student_id: str) -> Unary[PoolMember]:
     return Unary("AddToPool", request, convert.pool_member_from_proto)
 
 
-def pool(classroom_id: str) -> Unary[list[PoolMember]]:
+def pool_page(classroom_id: str, start: int = 0) -> Unary[tuple[list[PoolMember], int]]:
+    """One page of the pool from position ``start``: its elders and where the next page
+    starts (0: none). The clients' ``pool`` reads every page."""
     return Unary(
         "GetPool",
-        pb.GetPoolRequest(classroom_id=classroom_id),
-        lambda r: [convert.pool_member_from_proto(m) for m in r.members],
+        pb.GetPoolRequest(classroom_id=classroom_id, start=start),
+        lambda r: ([convert.pool_member_from_proto(m) for m in r.members], int(r.next_start)),
     )
+
+
+def next_pool_page(start: int, next_start: int) -> int:
+    """``next_start``, checked to move on (a server that sent the same page again)."""
+    if next_start and next_start <= start:
+        raise ValueError(f"GetPool paged back from {start} to {next_start}")
+    return next_start

@@ -193,8 +193,15 @@ class AsyncTeacherClient:
         return await self._run(calls.add_to_pool(classroom_id, student_id))
 
     async def pool(self, classroom_id: str) -> list[PoolMember]:
-        """The classroom's elders, in the order they joined."""
-        return await self._run(calls.pool(classroom_id))
+        """The classroom's elders, in the order they joined (GetPool, page by page)."""
+        members: list[PoolMember] = []
+        start = 0
+        while True:
+            page, following = await self._run(calls.pool_page(classroom_id, start))
+            members.extend(page)
+            start = calls.next_pool_page(start, following)
+            if not start:
+                return members
 
     # -- tasks and episodes ------------------------------------------------------------
 
@@ -238,7 +245,10 @@ class AsyncTeacherClient:
     async def watch_curriculum(
         self, classroom_id: str, student_id: str, recent: int = 0, timeout: float = 3600.0
     ) -> AsyncIterator[CurriculumView]:
-        """The current curriculum, then one more on every refit or advance, until ``timeout``."""
+        """The current curriculum, then one more on every refit or advance, until ``timeout``.
+
+        A server that stops (or loses its store) ends it with :class:`UnavailableError`:
+        watch again, on the next server."""
         self._connect()
         call = self._stub.WatchCurriculum(
             calls.watch_request(classroom_id, student_id, recent),

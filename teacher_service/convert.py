@@ -12,6 +12,7 @@ from typing import Any
 import numpy as np
 
 from teacher_service.api import teacher_pb2 as pb
+from teacher_service.errors import shown
 from teacher_service.models import (
     DEFAULT_REWARD_RANGE,
     FINAL,
@@ -136,7 +137,7 @@ def hyperparameters_from_proto(values: Any) -> dict[str, Any]:
     for name, value in values.items():
         kind = value.WhichOneof("kind")
         if kind is None:
-            raise ValueError(f"hyperparameter {name!r} has no value")
+            raise ValueError(f"hyperparameter {shown(name)} has no value")
         if kind == "vector":
             result[name] = list(value.vector.values)
         else:

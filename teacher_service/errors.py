@@ -6,6 +6,8 @@ a status code itself: it calls :func:`status_for` on whatever escaped the domain
 
 from __future__ import annotations
 
+from collections.abc import Iterable
+
 import grpc
 
 __all__ = [
@@ -20,8 +22,55 @@ __all__ = [
     "UnauthenticatedError",
     "UnavailableError",
     "error_for",
+    "shown",
+    "shown_all",
     "status_for",
 ]
+
+SHOWN_CHARS = 60
+"""How much of an input value an error message repeats (see :func:`shown`)."""
+
+MAX_DETAILS_BYTES = 4096
+"""The most a status message may take on the wire (grpc percent-encodes every byte
+outside printable ASCII in three): a longer one is cut. grpc refuses trailers over 16 KiB
+with RESOURCE_EXHAUSTED ('metadata size exceeds hard limit'), which would hide the real
+status code."""
+
+
+def shown(value: object) -> str:
+    """``repr(value)``, cut to a readable length: error messages never repeat a huge input.
+
+    Every message that echoes what a client sent (an id, a name, a kind, a vector) shows
+    it through this, so that its length is bounded whatever the input was."""
+    text = repr(value)
+    if len(text) <= SHOWN_CHARS:
+        return text
+    size = f" ({len(value)} characters)" if isinstance(value, str) else ""
+    if isinstance(value, list | tuple):
+        size = f" ({len(value)} items)"
+    return f"{text[: SHOWN_CHARS - 3]}...{size}"
+
+
+def shown_all(values: Iterable[object], most: int = 5) -> str:
+    """The first ``most`` of ``values``, each :func:`shown`, and how many more there are."""
+    items = list(values)
+    text = ", ".join(shown(v) for v in items[:most])
+    return text + (f" and {len(items) - most} more" if len(items) > most else "")
+
+
+def _cut(details: str) -> str:
+    """``details`` cut to :data:`MAX_DETAILS_BYTES` as grpc will encode it."""
+    budget = MAX_DETAILS_BYTES - 64
+    if len(details) * 12 <= budget:  # 4 UTF-8 bytes a character at most, 3 each encoded
+        return details
+    cost = 0
+    for i, char in enumerate(details[:budget]):
+        cost += sum(1 if 0x20 <= b <= 0x7E and b != 0x25 else 3 for b in char.encode())
+        if cost > budget:
+            return f"{details[:i]}... (message cut: {len(details):,} characters)"
+    if len(details) > budget:
+        return f"{details[:budget]}... (message cut: {len(details):,} characters)"
+    return details
 
 
 class ServiceError(Exception):
@@ -84,11 +133,12 @@ _CODES: tuple[tuple[type[BaseException], grpc.StatusCode], ...] = (
 
 
 def status_for(error: BaseException) -> tuple[grpc.StatusCode, str]:
-    """The status code and message a client sees for ``error``."""
+    """The status code and message a client sees for ``error`` (the message cut to
+    :data:`MAX_DETAILS_BYTES`, should one still repeat a long input)."""
     for kind, code in _CODES:
         if isinstance(error, kind):
-            return code, str(error) or kind.__name__
-    return grpc.StatusCode.INTERNAL, f"internal error ({type(error).__name__}): {error}"
+            return code, _cut(str(error) or kind.__name__)
+    return grpc.StatusCode.INTERNAL, _cut(f"internal error ({type(error).__name__}): {error}")
 
 
 def error_for(code: grpc.StatusCode, details: str) -> Exception:

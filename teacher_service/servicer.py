@@ -37,6 +37,15 @@ DEFAULT_MAX_STREAMS = 512
 DEFAULT_OPEN_TIMEOUT_S = 10.0
 """How long a RunEpisodes call may take to send its ``open``: ``--open-timeout``."""
 
+DEFAULT_DRAIN_S = 1.0
+"""At shutdown, how long an idle episode stream waits for its client's next message, to
+end in answer to it (see :meth:`TeacherServicer._idle`); at most the grace period."""
+
+SHUTTING_DOWN = "the teacher service is shutting down"
+
+_POOL_PAGE_HEADROOM_BYTES = 1024
+"""What a Pool page leaves of the message limit for its other fields (ids, next_start)."""
+
 _T = TypeVar("_T")
 
 
@@ -81,7 +90,29 @@ class TeacherServicer:
         self.open_timeout_s = open_timeout_s
         self.open_streams = 0
         """RunEpisodes and WatchCurriculum calls holding a slot now."""
-        self._idle_streams: set[asyncio.Task[Any]] = set()
+        self.drain_s = DEFAULT_DRAIN_S
+        """At shutdown, how long an idle episode stream waits for its client's next
+        message before it ends (see :meth:`_idle`); the server sets it."""
+        self._idle_streams: dict[asyncio.Task[Any], tuple[asyncio.Timeout, bool]] = {}
+
+    def check_store(self) -> None:
+        """Refuse any call with UNAVAILABLE once the store failed, reads included: memory
+        is ahead of the file then, and a read would show what was never acknowledged."""
+        failed = self.registry.failed
+        if failed is not None:
+            raise UnavailableError(f"the teacher service lost its store: {failed}")
+
+    def _reported_task(self, result: pb.EpisodeResult) -> list[float] | None:
+        """The task values a report repeats (None: none), refused before they are
+        converted when there are more than a task space has (each became a Python float:
+        110 MB for a 15 MB report)."""
+        count, most = len(result.task), self.registry.limits.max_dimensions
+        if count > most:
+            raise ValueError(
+                f"a reported task has at most {most} values (the server's max_dimensions), "
+                f"got {count:,}"
+            )
+        return list(result.task) or None
 
     def _stream_slot(self, method: str, context: Any) -> _StreamSlot:
         """A slot for a new stream, or RESOURCE_EXHAUSTED when all of them are taken."""
@@ -171,10 +202,8 @@ class TeacherServicer:
             try:
                 yield convert.curriculum_to_proto(watch.view)
                 while True:
-                    try:
-                        changed = await self._idle(watch.changes.get)
-                    except UnavailableError:
-                        return  # the server is stopping: the watch ends, as at its deadline
+                    # At shutdown: UNAVAILABLE, so that the client watches the next server.
+                    changed = await self._idle(watch.changes.get, client_writes=False)
                     if changed is None:  # deleted, or the service closes: say which
                         self.registry.check_student(cid, sid)
                         return
@@ -208,10 +237,25 @@ class TeacherServicer:
         return convert.pool_member_to_proto(member)
 
     async def GetPool(self, request: pb.GetPoolRequest, context: Any) -> pb.Pool:
+        """The elders from ``request.start`` on, as many as fit in one message (at least
+        one: a pre-test is accepted only if one elder's profiles fit, see
+        :func:`teacher_service.registry.limits.max_pretest_tasks`)."""
         members = self.registry.pool(request.classroom_id)
+        budget = self.registry.limits.max_message_bytes - _POOL_PAGE_HEADROOM_BYTES
+        page: list[pb.PoolMember] = []
+        size = 0
+        position = request.start
+        while position < len(members):
+            member = convert.pool_member_to_proto(members[position])
+            size += member.ByteSize() + 6  # its tag and length
+            if page and size > budget:
+                break
+            page.append(member)
+            position += 1
         return pb.Pool(
             classroom_id=request.classroom_id,
-            members=[convert.pool_member_to_proto(m) for m in members],
+            members=page,
+            next_start=position if position < len(members) else 0,
         )
 
     # -- tasks and episodes ------------------------------------------------------------
@@ -233,7 +277,7 @@ class TeacherServicer:
             request.student_id,
             result.task_id,
             result.reward,
-            list(result.task) or None,
+            self._reported_task(result),
             request.next_task,
         )
         response = pb.ReportEpisodeResponse(
@@ -278,7 +322,7 @@ class TeacherServicer:
                     student_id,
                     result.task_id,
                     result.reward,
-                    list(result.task) or None,
+                    self._reported_task(result),
                     True,
                 )
                 # A duplicate whose answer is no longer outstanding still gets a task to run.
@@ -292,9 +336,15 @@ class TeacherServicer:
         finally:
             slot.release()
 
-    async def _idle(self, waiting: Callable[[], Awaitable[_T]], timeout: float | None = None) -> _T:
+    async def _idle(
+        self,
+        waiting: Callable[[], Awaitable[_T]],
+        timeout: float | None = None,
+        *,
+        client_writes: bool = True,
+    ) -> _T:
         """Await ``waiting()`` (a stream's next message, a watch's next change) as an idle
-        stream: on shutdown, UNAVAILABLE at once instead of waiting for it.
+        stream, which a shutdown ends with UNAVAILABLE without waiting out its grace.
 
         An episode stream is idle between a student's reports (a whole episode, often
         seconds), and a stream that never sent its ``open`` is idle from the start, so a
@@ -302,28 +352,54 @@ class TeacherServicer:
         report is already committed; the client re-opens the stream to the restarted
         server (:class:`teacher_service.client.EpisodeStream` does). A stream that is not
         idle (its report is being applied or committed) is not interrupted: it gets the
-        grace period. ``timeout`` (seconds) raises ``TimeoutError`` after that long.
+        grace period, and is idle after its answer.
+
+        At shutdown a stream whose client writes (``client_writes``: RunEpisodes) waits
+        up to :attr:`drain_s` for the client's next message, and ends with UNAVAILABLE in
+        answer to it, without applying it (the client sends it again to the next server).
+        Ending the call while the client is writing would let grpc fail that write on the
+        client's side with INTERNAL ('Internal error from Core') instead of the status;
+        in answer to a message received, the client is reading and gets UNAVAILABLE. A
+        client still silent after ``drain_s`` (running an episode) is ended then. A watch
+        ends at once. ``timeout`` (seconds) raises ``TimeoutError`` after that long.
         """
         task = asyncio.current_task()
         assert task is not None
         if self.stopping.is_set():
-            raise UnavailableError("the teacher service is shutting down")
-        self._idle_streams.add(task)
+            if not client_writes:
+                raise UnavailableError(SHUTTING_DOWN)
+            timeout = self.drain_s if timeout is None else min(timeout, self.drain_s)
+        deadline = None if timeout is None else asyncio.get_running_loop().time() + timeout
         try:
-            if timeout is None:
-                return await waiting()
-            async with asyncio.timeout(timeout):
-                return await waiting()
-        except asyncio.CancelledError:
-            if not self.stopping.is_set():
-                raise  # the client went away
-            task.uncancel()
-            raise UnavailableError("the teacher service is shutting down") from None
-        finally:
-            self._idle_streams.discard(task)
+            async with asyncio.timeout_at(deadline) as scope:
+                self._idle_streams[task] = (scope, client_writes)
+                try:
+                    result = await waiting()
+                finally:
+                    del self._idle_streams[task]
+        except TimeoutError:
+            if self.stopping.is_set():
+                raise UnavailableError(SHUTTING_DOWN) from None
+            self.check_store()  # a watch ended by end_watches
+            raise
+        if self.stopping.is_set():
+            # Received, not applied: the client waits for this answer now, so it reads it.
+            raise UnavailableError(SHUTTING_DOWN)
+        return result
 
-    def end_idle_streams(self) -> None:
-        """(On the loop.) Wake every idle stream: episode streams end UNAVAILABLE, watches
-        end (see :meth:`_idle`)."""
-        for task in list(self._idle_streams):
-            task.cancel()
+    def end_watches(self) -> None:
+        """(On the loop, once the store failed.) End the watches waiting for a change with
+        UNAVAILABLE: none will come. Episode streams end at their next message."""
+        now = asyncio.get_running_loop().time()
+        for scope, client_writes in list(self._idle_streams.values()):
+            if not client_writes:
+                scope.reschedule(now)
+
+    def drain_idle_streams(self) -> None:
+        """(On the loop, once :attr:`stopping` is set.) End the idle streams (see
+        :meth:`_idle`): episode streams within :attr:`drain_s`, watches at once."""
+        now = asyncio.get_running_loop().time()
+        for scope, client_writes in list(self._idle_streams.values()):
+            end = now + self.drain_s if client_writes else now
+            when = scope.when()
+            scope.reschedule(end if when is None else min(when, end))

@@ -195,32 +195,63 @@ class DatabaseInUseError(StoreError, ValueError):
 
 
 def _take_ownership(path: str) -> int:
-    """Lock ``<path>.lock`` for this process, or raise :class:`DatabaseInUseError`.
+    """Lock the database file itself for this process, or raise :class:`DatabaseInUseError`.
 
     A database has one owner: two servers would each keep their own view of it. The
-    lock is an exclusive ``flock``, which the kernel releases when its holder exits,
-    however it ends (``kill -9`` included), so there is never a stale lock to remove;
-    the file holds the owner's pid, to name it. The lock file itself stays. (Not the
-    database file: SQLite's own locks are ``fcntl`` locks on it, and on NFS Linux
-    emulates ``flock`` with those.)
+    lock is an exclusive ``flock`` on the file (opened by its resolved path, created empty
+    if new, which SQLite takes for a new database), so it belongs to the file, not to a
+    name: a symlink or a hard link to it, or a path through a symlinked directory, meets
+    the same lock, and there is no lock file to delete or replace under a running owner.
+    The kernel releases it when its holder exits, however it ends (``kill -9``
+    included), so there is never a stale lock. It does not meet SQLite's own locks
+    (``fcntl`` byte ranges): Linux keeps the two kinds apart on local file systems, the
+    only ones WAL mode supports. ``<file>.lock`` beside the resolved file holds the
+    owner's pid, only to name it in the refusal (deleting it changes nothing).
     """
-    lock_path = path + ".lock"
+    real = os.path.realpath(path)
     try:
-        fd = os.open(lock_path, os.O_RDWR | os.O_CREAT, 0o644)  # not inherited by children
+        fd = os.open(real, os.O_RDWR | os.O_CREAT, 0o644)  # not inherited by children
     except OSError as error:
-        raise StoreError(f"cannot open the lock file {lock_path!r}: {error}") from error
+        raise StoreError(f"cannot open the database {path!r}: {error}") from error
     try:
         fcntl.flock(fd, fcntl.LOCK_EX | fcntl.LOCK_NB)
     except BlockingIOError:
-        owner = os.pread(fd, 64, 0).decode(errors="replace").strip() or "unknown"
+        owner = _owner_of(fd, real)
         os.close(fd)
         raise DatabaseInUseError(
             f"database {path!r} is already in use by another teacher service (pid {owner}); "
             "stop that one first, or serve another --db"
         ) from None
-    os.ftruncate(fd, 0)
-    os.pwrite(fd, f"{os.getpid()}\n".encode(), 0)
+    locked, named = os.fstat(fd), os.stat(real)
+    if (locked.st_dev, locked.st_ino) != (named.st_dev, named.st_ino):
+        os.close(fd)
+        raise StoreError(f"database {path!r} was replaced while it was being opened; retry")
+    try:
+        with open(real + ".lock", "w") as note:
+            note.write(f"{os.getpid()}\n")
+    except OSError:
+        pass  # only a name for the refusal
     return fd
+
+
+def _owner_of(fd: int, real: str) -> str:
+    """The pid holding the flock on ``fd``'s file (from /proc/locks, else the pid note
+    ``<file>.lock``), or ``"unknown"``."""
+    status = os.fstat(fd)
+    device = f"{os.major(status.st_dev):02x}:{os.minor(status.st_dev):02x}:{status.st_ino}"
+    try:
+        with open("/proc/locks") as locks:
+            for line in locks:
+                fields = line.split()
+                if fields[1:2] == ["FLOCK"] and len(fields) > 5 and fields[5] == device:
+                    return fields[4]
+    except OSError:
+        pass
+    try:
+        with open(real + ".lock") as note:
+            return note.read(64).strip() or "unknown"
+    except OSError:
+        return "unknown"
 
 
 @dataclass(frozen=True)

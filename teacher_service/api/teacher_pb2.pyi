@@ -665,15 +665,22 @@ class GetPoolRequest(_message.Message):
     DESCRIPTOR: _descriptor.Descriptor
 
     CLASSROOM_ID_FIELD_NUMBER: _builtins.int
+    START_FIELD_NUMBER: _builtins.int
     classroom_id: _builtins.str
+    start: _builtins.int
+    """The position of the first elder to send (0: from the first). A Pool holds the elders
+    from there on, as many as fit in one message (at least one); its next_start says
+    where the next page starts.
+    """
     def __init__(
         self,
         *,
         classroom_id: _builtins.str = ...,
+        start: _builtins.int = ...,
     ) -> None: ...
     _HasFieldArgType: _TypeAlias = _Never  # noqa: Y015
     def HasField(self, field_name: _HasFieldArgType) -> _builtins.bool: ...
-    _ClearFieldArgType: _TypeAlias = _typing.Literal["classroom_id", b"classroom_id"]  # noqa: Y015
+    _ClearFieldArgType: _TypeAlias = _typing.Literal["classroom_id", b"classroom_id", "start", b"start"]  # noqa: Y015
     def ClearField(self, field_name: _ClearFieldArgType) -> None: ...
     def WhichOneof(self, oneof_group: _Never) -> None: ...
 
@@ -685,7 +692,10 @@ class Pool(_message.Message):
 
     CLASSROOM_ID_FIELD_NUMBER: _builtins.int
     MEMBERS_FIELD_NUMBER: _builtins.int
+    NEXT_START_FIELD_NUMBER: _builtins.int
     classroom_id: _builtins.str
+    next_start: _builtins.int
+    """The start of the next page (GetPoolRequest.start), or 0 when members end the pool."""
     @_builtins.property
     def members(self) -> _containers.RepeatedCompositeFieldContainer[Global___PoolMember]: ...
     def __init__(
@@ -693,10 +703,11 @@ class Pool(_message.Message):
         *,
         classroom_id: _builtins.str = ...,
         members: _abc.Iterable[Global___PoolMember] | None = ...,
+        next_start: _builtins.int = ...,
     ) -> None: ...
     _HasFieldArgType: _TypeAlias = _Never  # noqa: Y015
     def HasField(self, field_name: _HasFieldArgType) -> _builtins.bool: ...
-    _ClearFieldArgType: _TypeAlias = _typing.Literal["classroom_id", b"classroom_id", "members", b"members"]  # noqa: Y015
+    _ClearFieldArgType: _TypeAlias = _typing.Literal["classroom_id", b"classroom_id", "members", b"members", "next_start", b"next_start"]  # noqa: Y015
     def ClearField(self, field_name: _ClearFieldArgType) -> None: ...
     def WhichOneof(self, oneof_group: _Never) -> None: ...
 
@@ -1037,8 +1048,11 @@ class AddStudentRequest(_message.Message):
     @_builtins.property
     def assessments(self) -> Global___AssessmentPlan:
         """Classroom errors: INVALID_ARGUMENT for classroom-again with from_student or uploaded,
-        PriorSource.classroom for another teacher, a bad plan (pretest_grid < 1, a grid of more
-        than 10^6 tasks, a malformed kind), join_pool for a teacher that fits no GMMs, a plan
+        PriorSource.classroom for another teacher, more than 64 kinds or a malformed one in
+        it, a bad plan (pretest_grid < 1, a pre-test whose plan with both assessments would
+        not fit in the server's message limit, 16 MiB by default: at most about
+        2 MiB / (d + 2) tasks in d dimensions, e.g. a grid of 724 in 2-D, 74 in 3-D; a
+        malformed kind), join_pool for a teacher that fits no GMMs, a plan
         disagreeing with classroom-again's hyperparameters; FAILED_PRECONDITION for an empty
         pool, no elder of the kinds asked for, or none whose pre-test was taken as the
         student's will be (on its pretest_grid after its pretrain_episodes: the message names

@@ -221,7 +221,8 @@ class TeacherServiceServicer:
         raise NotImplementedError('Method not implemented!')
 
     def GetPool(self, request, context):
-        """The classroom's pool of elders, in the order they joined (NOT_FOUND: no classroom).
+        """The classroom's pool of elders, in the order they joined (NOT_FOUND: no classroom),
+        a page at a time: a pool can outgrow one message (see Pool.next_start).
         """
         context.set_code(grpc.StatusCode.UNIMPLEMENTED)
         context.set_details('Method not implemented!')

@@ -74,7 +74,9 @@ class TeacherServiceStub:
     missing); ALREADY_EXISTS if it is an elder already.
     """
     GetPool: _grpc.UnaryUnaryMultiCallable[_teacher_pb2.GetPoolRequest, _teacher_pb2.Pool]
-    """The classroom's pool of elders, in the order they joined (NOT_FOUND: no classroom)."""
+    """The classroom's pool of elders, in the order they joined (NOT_FOUND: no classroom),
+    a page at a time: a pool can outgrow one message (see Pool.next_start).
+    """
 
 @_typing.type_check_only
 class TeacherServiceAsyncStub(TeacherServiceStub):
@@ -108,7 +110,9 @@ class TeacherServiceAsyncStub(TeacherServiceStub):
     missing); ALREADY_EXISTS if it is an elder already.
     """
     GetPool: _aio.UnaryUnaryMultiCallable[_teacher_pb2.GetPoolRequest, _teacher_pb2.Pool]  # type: ignore[assignment]
-    """The classroom's pool of elders, in the order they joined (NOT_FOUND: no classroom)."""
+    """The classroom's pool of elders, in the order they joined (NOT_FOUND: no classroom),
+    a page at a time: a pool can outgrow one message (see Pool.next_start).
+    """
 
 class TeacherServiceServicer(metaclass=_abc_1.ABCMeta):
     @_abc_1.abstractmethod
@@ -235,6 +239,8 @@ class TeacherServiceServicer(metaclass=_abc_1.ABCMeta):
         request: _teacher_pb2.GetPoolRequest,
         context: _ServicerContext,
     ) -> _typing.Union[_teacher_pb2.Pool, _abc.Awaitable[_teacher_pb2.Pool]]:
-        """The classroom's pool of elders, in the order they joined (NOT_FOUND: no classroom)."""
+        """The classroom's pool of elders, in the order they joined (NOT_FOUND: no classroom),
+        a page at a time: a pool can outgrow one message (see Pool.next_start).
+        """
 
 def add_TeacherServiceServicer_to_server(servicer: TeacherServiceServicer, server: _typing.Union[_grpc.Server, _aio.Server]) -> None: ...

@@ -55,6 +55,7 @@ from teacher_service.registry.validation import (
     check_id,
     check_seed,
     checked_classroom,
+    checked_kinds,
     checked_plan,
 )
 from teacher_service.store import Store, StudentRow
@@ -281,7 +282,7 @@ class Registry:
         plan = assessments
         selection: PoolSelection | None = None
         if needs_classroom(spec.algorithm):
-            kinds = () if from_pool is None else tuple(from_pool)
+            kinds = () if from_pool is None else checked_kinds(from_pool)
             grid, pretrain = self._classroom_pretest(spec)
             # The pool first: a plan copied from the elders' but no hyperparameters is the
             # likely mistake, and the pool's refusal names the elders' values to set.
@@ -296,7 +297,7 @@ class Registry:
                 f"{spec.algorithm!r}"
             )
         if plan is not None:
-            checked_plan(plan, classroom)
+            checked_plan(plan, classroom, self.limits.max_message_bytes)
         if selection is None:
             teacher = new_teacher(classroom, spec, stored_prior, self._fitter)
         else:

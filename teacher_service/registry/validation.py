@@ -12,8 +12,9 @@ from collections.abc import Sequence
 
 import numpy as np
 
-from teacher_service.errors import NotFoundError
+from teacher_service.errors import NotFoundError, shown
 from teacher_service.models import AssessmentPlan, ClassroomSpec, TeacherSpec
+from teacher_service.registry.limits import MAX_KINDS, max_pretest_tasks, plan_bytes
 from teacher_service.teachers.classroom import MAX_PRETEST_TASKS
 from teacher_service.teachers.task_space import RewardRange, TaskSpace
 
@@ -23,6 +24,7 @@ __all__ = [
     "check_same_task",
     "check_seed",
     "checked_classroom",
+    "checked_kinds",
     "checked_plan",
     "shown",
     "task_id",
@@ -32,17 +34,7 @@ __all__ = [
 # Always fullmatch: with match(), "$" also matches before a final newline ("c\n").
 _ID = re.compile(r"[A-Za-z0-9._-]{1,128}")
 _TASK_ID = re.compile(r"t(\d{1,18})\.(\d{1,18})")
-_SHOWN_CHARS = 60
 _KIND = re.compile(r"[A-Za-z0-9._-]{0,64}")
-
-
-def shown(value: object) -> str:
-    """``repr(value)``, cut to a readable length: error messages never repeat a huge input."""
-    text = repr(value)
-    if len(text) <= _SHOWN_CHARS:
-        return text
-    size = f" ({len(value)} characters)" if isinstance(value, str) else ""
-    return f"{text[: _SHOWN_CHARS - 3]}...{size}"
 
 
 def check_id(kind: str, value: str) -> str:
@@ -114,7 +106,8 @@ def checked_classroom(spec: ClassroomSpec, max_dimensions: int) -> ClassroomSpec
     if len(names) != space.dim:
         raise ValueError(f"task space has {space.dim} dimensions but {len(names)} names")
     if len(set(names)) != len(names):
-        raise ValueError(f"task dimension names must be distinct, got {list(names)}")
+        twice = next(name for i, name in enumerate(names) if name in names[:i])
+        raise ValueError(f"task dimension names must be distinct, got {shown(twice)} twice")
     for name in names:
         if not name or len(name) > 128:
             raise ValueError(f"task dimension names need 1 to 128 characters, got {shown(name)}")
@@ -127,14 +120,34 @@ def checked_classroom(spec: ClassroomSpec, max_dimensions: int) -> ClassroomSpec
     )
 
 
-def checked_plan(plan: AssessmentPlan, classroom: ClassroomSpec) -> AssessmentPlan:
-    """An assessment plan a student of ``classroom`` can take, or a ``ValueError``."""
+def checked_plan(
+    plan: AssessmentPlan, classroom: ClassroomSpec, max_message_bytes: int
+) -> AssessmentPlan:
+    """An assessment plan a student of ``classroom`` can take, or a ``ValueError``.
+
+    Its pre-test must fit in the answers that send it back: GetAssessmentPlan's plan (the
+    tasks and both assessments) and GetPool's elder must each fit in one message of
+    ``max_message_bytes`` (:func:`.limits.max_pretest_tasks`)."""
     if plan.pretest_grid < 1:
         raise ValueError(f"the assessment plan needs pretest_grid >= 1, got {plan.pretest_grid}")
-    if plan.pretest_grid**classroom.dim > MAX_PRETEST_TASKS:
+    dim = classroom.dim
+    tasks = plan.pretest_grid**dim
+    if tasks > MAX_PRETEST_TASKS:
         raise ValueError(
-            f"a pre-test grid of {plan.pretest_grid} points in {classroom.dim} dimensions "
+            f"a pre-test grid of {plan.pretest_grid} points in {dim} dimensions "
             f"has more than {MAX_PRETEST_TASKS} tasks"
+        )
+    most = max_pretest_tasks(dim, max_message_bytes)
+    if tasks > most:
+        grid = 1
+        while (grid + 1) ** dim <= most:
+            grid += 1
+        raise ValueError(
+            f"a pre-test grid of {plan.pretest_grid} points in {dim} dimensions has "
+            f"{tasks:,} tasks: its assessment plan with both assessments (about "
+            f"{plan_bytes(tasks, dim):,} bytes) would not fit in the service's message "
+            f"limit of {max_message_bytes:,} bytes, so it could never be sent back; at most "
+            f"{most:,} tasks in {dim} dimensions (pretest_grid <= {grid})"
         )
     if plan.pretrain_episodes < 0:
         raise ValueError(f"pretrain_episodes must be >= 0, got {plan.pretrain_episodes}")
@@ -143,3 +156,17 @@ def checked_plan(plan: AssessmentPlan, classroom: ClassroomSpec) -> AssessmentPl
             f"a student's kind is 0 to 64 characters from A-Z a-z 0-9 . _ -, got {shown(plan.kind)}"
         )
     return plan
+
+
+def checked_kinds(kinds: Sequence[str]) -> tuple[str, ...]:
+    """The kinds of ``FromClassroom.kinds``: at most :data:`.limits.MAX_KINDS`, each a
+    valid kind (an AssessmentPlan's), or a ``ValueError``."""
+    if len(kinds) > MAX_KINDS:
+        raise ValueError(f"FromClassroom.kinds names at most {MAX_KINDS} kinds, got {len(kinds):,}")
+    for kind in kinds:
+        if not isinstance(kind, str) or not _KIND.fullmatch(kind):
+            raise ValueError(
+                f"FromClassroom.kinds: a kind is 0 to 64 characters from A-Z a-z 0-9 . _ -, "
+                f"got {shown(kind)}"
+            )
+    return tuple(kinds)

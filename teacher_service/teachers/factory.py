@@ -9,6 +9,7 @@ from typing import Any
 
 import numpy as np
 
+from teacher_service.errors import shown, shown_all
 from teacher_service.teachers.adr import ADRTeacher
 from teacher_service.teachers.again import AGAINPoolTeacher, AGAINRewardTeacher, AGAINTimeTeacher
 from teacher_service.teachers.alp_gmm import ALPGMMTeacher
@@ -168,7 +169,7 @@ def _registration(name: str) -> Registration:
         return REGISTRATIONS[name]
     except (KeyError, TypeError):
         raise ValueError(
-            f"unknown teacher {name!r}; choose one of: {', '.join(REGISTRATIONS)}"
+            f"unknown teacher {shown(name)}; choose one of: {', '.join(REGISTRATIONS)}"
         ) from None
 
 
@@ -223,7 +224,7 @@ def make_teacher(
     unknown = sorted(set(hyperparameters) - set(known))
     if unknown:
         raise ValueError(
-            f"unknown hyperparameter(s) {', '.join(unknown)} for teacher {name!r}; "
+            f"unknown hyperparameter(s) {shown_all(unknown)} for teacher {name!r}; "
             f"it takes: {', '.join(known) or 'none'}"
         )
     hyperparameters = check_hyperparameters(hyperparameters, dim=np.asarray(low).size)

@@ -25,6 +25,7 @@ from dataclasses import dataclass
 from numbers import Integral, Real
 from typing import Any, Literal
 
+from teacher_service.errors import shown
 from teacher_service.teachers.gmm_fit import GMM_BACKENDS
 
 __all__ = ["HYPERPARAMETERS", "Hyperparameter", "check_hyperparameters"]
@@ -76,9 +77,7 @@ class Hyperparameter:
         """``value`` in its canonical Python type, or ``ValueError`` naming ``name``."""
         if value is None and self.optional:
             return None
-        refused = ValueError(
-            f"hyperparameter {name} must be {self.describe()}, got {_shown(value)}"
-        )
+        refused = ValueError(f"hyperparameter {name} must be {self.describe()}, got {shown(value)}")
         if self.kind == "bool":
             if not isinstance(value, bool):
                 raise refused
@@ -86,7 +85,7 @@ class Hyperparameter:
         if self.kind == "choice":
             if not isinstance(value, str) or value not in self.choices:
                 raise ValueError(
-                    f"unknown {self.noun or 'value'} {_shown(value)} for hyperparameter "
+                    f"unknown {self.noun or 'value'} {shown(value)} for hyperparameter "
                     f"{name}; choose one of: {', '.join(self.choices)}"
                 )
             return value
@@ -128,11 +127,6 @@ def _number(value: float) -> str:
     if math.isinf(value):
         return "inf" if value > 0 else "-inf"
     return f"{value:g}" if not float(value).is_integer() else f"{int(value):,}"
-
-
-def _shown(value: Any) -> str:
-    text = repr(value)
-    return text if len(text) <= 80 else text[:77] + "..."
 
 
 def _int(low: int, high: int = _LONG) -> Hyperparameter:

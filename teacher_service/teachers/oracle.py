@@ -33,6 +33,7 @@ from typing import Any
 
 import numpy as np
 
+from teacher_service.errors import shown
 from teacher_service.teachers.base import CurriculumState, GaussianView, Teacher
 from teacher_service.teachers.task_space import PAPER_REWARD_RANGE
 
@@ -107,7 +108,9 @@ class OracleTeacher(Teacher):
             value = default
         corner = np.asarray(value, dtype=np.float64).reshape(-1)
         if corner.size != self.space.dim or np.any((corner < 0) | (corner > 1)):
-            raise ValueError(f"{name} must be {self.space.dim} numbers in [0, 1], got {value}")
+            raise ValueError(
+                f"{name} must be {self.space.dim} numbers in [0, 1], got {shown(corner.tolist())}"
+            )
         return corner
 
     def unit_mean(self) -> np.ndarray:

@@ -361,7 +361,9 @@ def test_a_watch_takes_a_stream_slot_and_does_not_hold_a_shutdown(tmp_path: Path
         stopper.start()
         stopper.join(timeout=30)  # far below the 120 s grace
         stopped = not stopper.is_alive()
-        assert list(watch) == []  # the watch ended cleanly, as at its deadline
+        with pytest.raises(grpc.RpcError) as info:
+            list(watch)  # the watch ended with UNAVAILABLE: its client watches the next server
+        assert info.value.code() == C.UNAVAILABLE
     finally:
         hold.set()
         channel.close()

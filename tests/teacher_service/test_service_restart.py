@@ -175,3 +175,105 @@ def test_sigterm_drains_persists_and_exits_zero(tmp_path: Path) -> None:
         student = client.get_student("room", "r")
         assert (student.episodes, student.tasks_issued) == (1, 1)
     server.terminate()
+
+
+def _streams_across_sigterm(db: Path, fast: int, slow: int) -> dict[str, list[str]]:
+    """Raw grpc.aio episode streams (``fast`` ones reporting back to back, ``slow`` ones
+    pausing 3 s between reports, as workers running episodes) and two watches on a
+    ``classroom serve`` that gets SIGTERM mid-way; each call's final status code."""
+    import asyncio
+
+    import grpc
+
+    from teacher_service.api import teacher_pb2 as pb
+    from teacher_service.api import teacher_pb2_grpc as pb_grpc
+
+    server = Serve(db)
+    ended: dict[str, list[str]] = {"fast": [], "slow": [], "watch": [], "raised": []}
+
+    async def run() -> None:
+        async with grpc.aio.insecure_channel(server.address) as channel:
+            stub = pb_grpc.TeacherServiceStub(channel)
+            await stub.CreateClassroom(
+                pb.CreateClassroomRequest(
+                    classroom_id="c", task_space=pb.TaskSpace(low=[0, 0], high=[1, 1])
+                ),
+                timeout=30,
+            )
+            for i in range(fast + slow):
+                await stub.AddStudent(
+                    pb.AddStudentRequest(
+                        classroom_id="c",
+                        student_id=f"s{i}",
+                        teacher=pb.TeacherSpec(algorithm="random", seed=i),
+                    ),
+                    timeout=30,
+                )
+            reports = 0
+            busy = asyncio.Event()
+
+            async def stream(i: int, pause: float) -> None:
+                call = stub.RunEpisodes(timeout=60)
+                opening = pb.RunEpisodesRequest.Open(
+                    classroom_id="c", student_id=f"s{i}", first_task=True
+                )
+                try:
+                    await call.write(pb.RunEpisodesRequest(open=opening))
+                    answer = await call.read()
+                    for _ in range(100_000):  # bounded: the SIGTERM comes within seconds
+                        await asyncio.sleep(pause)
+                        result = pb.EpisodeResult(task_id=answer.task.task_id, reward=0.5)
+                        await call.write(pb.RunEpisodesRequest(result=result))
+                        answer = await call.read()
+                        nonlocal reports
+                        reports += 1
+                        if reports > 20 * fast:
+                            busy.set()
+                except grpc.aio.AioRpcError as error:
+                    ended["raised"].append(error.code().name)
+                except asyncio.InvalidStateError:
+                    pass  # a write after the call ended: its status says why
+                ended["slow" if pause else "fast"].append((await call.code()).name)
+
+            async def watch(i: int) -> None:
+                call = stub.WatchCurriculum(
+                    pb.WatchCurriculumRequest(classroom_id="c", student_id=f"s{i}"), timeout=60
+                )
+                try:
+                    async for _ in call:
+                        pass
+                except grpc.aio.AioRpcError:
+                    pass
+                ended["watch"].append((await call.code()).name)
+
+            tasks = [asyncio.create_task(stream(i, 0.0)) for i in range(fast)]
+            tasks += [asyncio.create_task(stream(fast + i, 3.0)) for i in range(slow)]
+            tasks += [asyncio.create_task(watch(i)) for i in range(2)]
+            await asyncio.wait_for(busy.wait(), 60)
+            await asyncio.sleep(0.5)  # the slow streams are mid-episode now
+            server.process.send_signal(signal.SIGTERM)
+            await asyncio.wait_for(asyncio.gather(*tasks), 60)
+
+    try:
+        asyncio.run(run())
+        out, _ = server.process.communicate(timeout=60)  # it got its SIGTERM in run()
+    finally:
+        if server.process.poll() is None:
+            server.process.kill()
+            server.process.wait(30)
+    assert server.process.returncode == 0, out
+    return ended
+
+
+def test_sigterm_ends_every_stream_with_unavailable(tmp_path: Path) -> None:
+    """Raw grpc.aio streams, no client library: at SIGTERM every one ends UNAVAILABLE, so
+    that any client retries. 2-7% of them (here up to 80%) used to end INTERNAL ('Internal
+    error from Core'): the server ended a stream while its client was writing the next
+    report, and grpc failed that write on the client's side instead of showing the
+    status. A stream is now ended in answer to its client's next message."""
+    for round_ in range(2):
+        ended = _streams_across_sigterm(tmp_path / f"s{round_}.db", fast=30, slow=3)
+        assert ended["fast"] == ["UNAVAILABLE"] * 30, ended
+        assert ended["slow"] == ["UNAVAILABLE"] * 3, ended
+        assert ended["watch"] == ["UNAVAILABLE"] * 2, ended
+        assert set(ended["raised"]) <= {"UNAVAILABLE"}, ended
