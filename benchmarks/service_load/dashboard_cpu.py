@@ -17,6 +17,13 @@ from round to round:
 The figure is the server's CPU (user + system, the server and its refit worker, from
 /proc) per report, and its ratio to ``off``. The page readers also count the updates
 they received, to show the pages were live.
+
+On a shared machine those ratios move by several percent from run to run, more than
+the dashboard costs, so ``--direct`` also measures that cost itself, in one process with
+nothing else in it: the CPU time (``time.process_time``) of one student page's update
+(the view, the figures, their JSON) for ALP-GMM students of 2,000 episodes, and of one
+refresh of the classrooms page with 64 students; ten pages cost nine updates and half a
+classrooms refresh a second (the pages' pace).
 """
 
 from __future__ import annotations
@@ -99,13 +106,68 @@ def run(mode: str, rate: float) -> dict[str, Any]:
 PAGES_GRACE_S = 0.5
 
 
+def direct() -> None:
+    """The CPU time of one student-page update and one classrooms refresh, in-process."""
+    from benchmarks.teacher_service_load import reward_of
+    from teacher_service.client import TeacherClient
+    from teacher_service.dashboard import pages
+    from teacher_service.server import create_server
+
+    server, port = create_server("127.0.0.1:0", http="127.0.0.1:0")
+    server.start()
+    try:
+        with TeacherClient(f"127.0.0.1:{port}", timeout=60) as client:
+            client.create_classroom(bench.CLASSROOM, bench.LOW, bench.HIGH, ("height", "spacing"))
+            for i in range(SHAPE[0]):
+                client.add_student(bench.CLASSROOM, f"s{i:03d}", "alp-gmm", seed=i)
+            for i in range(0, 63, 7):
+                with client.episodes(bench.CLASSROOM, f"s{i:03d}") as stream:
+                    task = stream.first()
+                    for _ in range(2000):
+                        task = stream.report(task.task_id, reward_of(task.values))
+        hub = server.dashboard.hub
+
+        async def measure() -> tuple[float, float]:
+            subscribers = [
+                await hub.join_student(bench.CLASSROOM, f"s{i:03d}", (0, 1))
+                for i in range(0, 63, 7)
+            ]
+            feeds = list(hub.feeds.values())
+            start = time.process_time()
+            for _ in range(20):
+                for feed in feeds:
+                    await feed._refresh(curriculum=False)
+            update = (time.process_time() - start) / (20 * len(feeds))
+            start = time.process_time()
+            for _ in range(20):
+                pages.classrooms_table(await hub.classrooms(), hub.activity)
+            classrooms = (time.process_time() - start) / 20
+            for i, subscriber in zip(range(0, 63, 7), subscribers, strict=True):
+                hub.leave_student((bench.CLASSROOM, f"s{i:03d}"), subscriber)
+            return update, classrooms
+
+        update, classrooms = server._loop.call(measure())
+    finally:
+        server.stop()
+    per_second = 9 * update + classrooms / 2
+    print(
+        f"direct: {1e3 * update:.2f} ms per student-page update, {1e3 * classrooms:.2f} ms per "
+        f"classrooms refresh (64 students): ten pages cost {1e3 * per_second:.1f} ms of CPU "
+        "per second"
+    )
+
+
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     parser.add_argument("--rounds", type=int, default=3)
+    parser.add_argument("--direct", action="store_true", help="only the in-process measurement")
     parser.add_argument("--rate", type=float, default=0.0, help="reports/s in all; 0 saturates")
     args = parser.parse_args()
     limit_threads(1, include_torch=False)
     print(describe())
+    if args.direct:
+        direct()
+        return
     print(f"load shape: {SHAPE}  rate: {args.rate}  pages: {len(PAGES)}")
     modes = ["off", "idle", "pages"]
     cpu: dict[str, list[float]] = {m: [] for m in modes}

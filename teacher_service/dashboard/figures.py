@@ -364,7 +364,7 @@ def in_list_figure(in_list: InList) -> dict[str, Any]:
         ],
         "layout": {
             "title": {"text": f"IN list: {current}", "x": 0.01, "xanchor": "left"},
-            "xaxis": {"title": {"text": "entry of C"}, "dtick": 1},
+            "xaxis": {"title": {"text": "entry of C"}, **({"dtick": 1} if n <= 20 else {})},
             "yaxis": {"title": {"text": "threshold R (normalised return)"}},
             "margin": _MARGIN,
         },
