@@ -189,17 +189,22 @@ def test_a_second_server_by_a_symlink_refuses_and_the_first_one_carries_on(
 ) -> None:
     db = tmp_path / "service.db"
     first = Serve(db)
-    with TeacherClient(first.address, timeout=30) as client:
-        client.create_classroom("room", [0, 0], [1, 1])
-        (tmp_path / "other.db").symlink_to(db)
-        (tmp_path / "service.db.lock").unlink()
-        second = serve_once(tmp_path / "other.db")
-        assert second.returncode != 0 and "serving on" not in second.stdout
-        assert f"pid {first.process.pid}" in second.stderr, second.stderr
-        client.add_student("room", "s", "random", seed=1)  # the owner still commits
-        assert client.get_student("room", "s").student_id == "s"
-    code, _ = first.terminate()
-    assert code == 0
+    try:
+        with TeacherClient(first.address, timeout=30) as client:
+            client.create_classroom("room", [0, 0], [1, 1])
+            (tmp_path / "other.db").symlink_to(db)
+            (tmp_path / "service.db.lock").unlink()
+            second = serve_once(tmp_path / "other.db")
+            assert second.returncode != 0 and "serving on" not in second.stdout
+            assert f"pid {first.process.pid}" in second.stderr, second.stderr
+            client.add_student("room", "s", "random", seed=1)  # the owner still commits
+            assert client.get_student("room", "s").student_id == "s"
+        code, _ = first.terminate()
+        assert code == 0
+    finally:
+        if first.process.poll() is None:
+            first.process.kill()
+            first.process.wait(30)
 
 
 # -- issue 26 item 6: after a failed commit every call is refused, reads too ------------
