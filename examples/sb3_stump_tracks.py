@@ -10,6 +10,12 @@ classroom and student are kept on the server (the SB3 model is not saved here).
 At the end it prints the episodes SB3 ran and the episodes the teacher applied: the same
 number, since every finished episode is reported once and the one cut by the end of
 training is not reported at all.
+
+A teacher that learns from the student's value estimates (``--algorithm self-paced``)
+asks, at its update points, for the values of recent episodes' initial observations:
+the wrapper's ``value_fn`` answers with SB3's critics (``sac_values``: the twin Q
+networks at the actor's deterministic action, their minimum). ``--hyperparameters``
+sets the teacher's (e.g. '{"sp_update_frequency": 20000, "sp_update_offset": 40000}').
 """
 
 from __future__ import annotations
@@ -17,6 +23,19 @@ from __future__ import annotations
 import argparse
 import json
 from pathlib import Path
+from typing import Any
+
+
+def sac_values(model: Any, observations: Any) -> Any:
+    """SB3 SAC's value of each observation under its current policy: min_k Q_k(s, pi(s)),
+    the critics at the actor's deterministic (squashed, [-1, 1]) action."""
+    import torch
+
+    with torch.no_grad():
+        obs, _ = model.policy.obs_to_tensor(observations)
+        actions = model.actor(obs, deterministic=True)
+        q = torch.cat(model.critic(obs, actions), dim=1)
+        return q.min(dim=1).values.cpu().numpy()
 
 
 def main(argv: list[str] | None = None) -> dict[str, int]:
@@ -30,6 +49,7 @@ def main(argv: list[str] | None = None) -> dict[str, int]:
     parser.add_argument("--max-episode-steps", type=int, default=2000)
     parser.add_argument("--learning-starts", type=int, default=10_000)
     parser.add_argument("--threads", type=int, default=1, help="torch/BLAS threads")
+    parser.add_argument("--hyperparameters", help="the teacher's, as JSON (a new student)")
     parser.add_argument("--json", help="write the two episode counts here")
     args = parser.parse_args(argv)
 
@@ -47,11 +67,18 @@ def main(argv: list[str] | None = None) -> dict[str, int]:
     from student_worker.wrappers import CurriculumWrapper
 
     client = connect(args.address)
-    ensure_student(client, args.classroom, args.student, args.algorithm, args.seed)
+    hyperparameters = json.loads(args.hyperparameters) if args.hyperparameters else None
+    ensure_student(client, args.classroom, args.student, args.algorithm, args.seed, hyperparameters)
     start = client.get_student(args.classroom, args.student).episodes
 
     env = gym.make("StumpTracks-v0", max_episode_steps=args.max_episode_steps)
-    env = CurriculumWrapper(env, client, args.classroom, args.student)
+    asked = []  # value requests answered (only a teacher like self-paced sends them)
+
+    def value_fn(observations: Any) -> Any:
+        asked.append(len(observations))
+        return sac_values(model, observations)  # the model below, by the time it asks
+
+    env = CurriculumWrapper(env, client, args.classroom, args.student, value_fn=value_fn)
 
     class CountEpisodes(BaseCallback):
         """SB3's own view: episodes that ended, from the ``dones`` of every step."""
@@ -69,6 +96,7 @@ def main(argv: list[str] | None = None) -> dict[str, int]:
     counts = {
         "sb3_episodes": counter.episodes,
         "teacher_episodes": client.get_student(args.classroom, args.student).episodes - start,
+        "value_requests": len(asked),
     }
     print(
         f"SB3 ran {counts['sb3_episodes']} episodes; the teacher applied "

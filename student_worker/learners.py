@@ -71,6 +71,16 @@ class Learner(Protocol):
         """``{"score": % of the test set mastered, ...}``."""
         ...
 
+    def initial_observation(self) -> np.ndarray:
+        """The observation the latest :meth:`run_episode` started from, flattened (a
+        teacher that learns from value estimates keeps it)."""
+        ...
+
+    def values(self, observations: np.ndarray) -> np.ndarray:
+        """The learner's values of ``observations`` (one per row) under its current
+        policy: the answer to a teacher's value request (Self-Paced)."""
+        ...
+
     def assess(self, tasks: np.ndarray) -> list[float]:
         """Returns on ``tasks`` (an assessment's pre-test set), without training on them."""
         ...
@@ -127,9 +137,19 @@ class ToyLearner:
 
     def __init__(self, spec: LearnerSpec) -> None:
         self.student = ToyStudent(TOY_BOX[0], TOY_BOX[1], spec.seed, spec.toy)
+        self._last_task = np.zeros(len(TOY_BOX[0]))
 
     def run_episode(self, task: np.ndarray) -> tuple[float, int]:
+        self._last_task = np.asarray(task, dtype=np.float64).copy()
         return self.student.episode(task), 1
+
+    def initial_observation(self) -> np.ndarray:
+        """The toy's state is its task."""
+        return self._last_task.copy()
+
+    def values(self, observations: np.ndarray) -> np.ndarray:
+        """Each task's expected return now: its cell's competence / 100 (noise-free)."""
+        return np.array(self.student.profile(np.asarray(observations, dtype=np.float64)))
 
     def evaluate(self) -> dict[str, float]:
         return {"score": self.student.score()}
@@ -193,6 +213,7 @@ class WalkerLearner:
             )
         self.episodes = 0
         """Training episodes run: each one's track seed is derived from it (resumable)."""
+        self._initial_observation = np.zeros(self.obs_dim)
 
     def _from_pretrained(self, source: str, walker: str) -> Any:
         from student_worker.pretrain import resolve_pretrained
@@ -217,7 +238,15 @@ class WalkerLearner:
         options = {"stump_height": float(task[0]), "stump_spacing": float(task[1])}
         result = run_episode(self.env, self.agent, options=options, seed=self._episode_seed())
         self.episodes += 1
+        self._initial_observation = np.array(result.initial_observation)
         return result.episode_return, result.length
+
+    def initial_observation(self) -> np.ndarray:
+        return self._initial_observation.copy()
+
+    def values(self, observations: np.ndarray) -> np.ndarray:
+        """SAC's twin critics at the policy's deterministic action (``SACAgent.values``)."""
+        return self.agent.values(observations)
 
     def evaluate(self) -> dict[str, float]:
         from student_worker.test_sets import evaluate, load_test_set

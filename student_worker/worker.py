@@ -201,7 +201,8 @@ class StudentWorker:
             cfg.teacher_address, token=cfg.teacher_token, timeout=cfg.rpc_timeout_s
         )
         try:
-            stream = client.episodes(cfg.classroom_id, cfg.student_id)
+            # A teacher that learns from value estimates asks the learner (Self-Paced).
+            stream = client.episodes(cfg.classroom_id, cfg.student_id, value_fn=learner.values)
             loop = _Loop(self, cfg, learner, state, client, stream, attempt)
             replayed = loop.replay()
             loop.train(stop_at)
@@ -340,13 +341,18 @@ class _Loop:
             if i + 1 < len(rows):
                 nxt = rows[i + 1]
                 state.pending = PendingTask(nxt["task_id"], nxt["task"])
-            else:
-                self._report(row["task_id"], row["reward"], row["task"])
+            else:  # the replayed episode started where the journalled one did
+                self._report(row["task_id"], row["reward"], row["task"], row["steps"])
             self._after_episode()
         return len(rows)
 
-    def _report(self, task_id: str, reward: float, task: list[float]) -> None:
-        issued = self._retrying(lambda: self.stream.report(task_id, reward, task))
+    def _report(self, task_id: str, reward: float, task: list[float], steps: int) -> None:
+        # Steps and the initial observation: read only by a teacher that learns from
+        # value estimates (Self-Paced), whose requests the stream's value_fn answers.
+        observation = self.learner.initial_observation()
+        issued = self._retrying(
+            lambda: self.stream.report(task_id, reward, task, steps, observation)
+        )
         self.state.pending = PendingTask(issued.task_id, issued.values.tolist())
 
     def train(self, stop_at: int) -> None:
@@ -368,7 +374,7 @@ class _Loop:
             self.journal.append(line)
             if self.worker.store is not None:
                 self.worker.store.push_row(state.episodes, line)
-            self._report(pending.task_id, reward, pending.task)
+            self._report(pending.task_id, reward, pending.task, steps)
             self._after_episode()
         self._finish(stop_at)
 

@@ -21,6 +21,13 @@ What it does, episode by episode:
 * ``info`` (of ``reset`` and of every ``step``) holds ``task`` (``{name: value}``),
   ``task_id`` and ``teacher_episodes``, the student's applied episodes as the teacher
   last said (after this episode's report, on its last step).
+* A teacher that learns from the student's value estimates (``self-paced``) needs each
+  episode's steps (always reported) and initial observation, and, at its update points,
+  the values of recent initial observations under the current policy: pass ``value_fn``
+  (``value_fn(observations) -> values``; the wrapper then reports the observation that
+  ``reset`` returned, and calls ``value_fn`` when the service asks, inside the ``step``
+  that reports, before the next task comes). For SB3, e.g. SAC:
+  ``value_fn=lambda obs: sac_values(model, obs)`` (``examples/sb3_stump_tracks.py``).
 
 An episode cut short by a ``reset`` before it ended (a trainer restarting its loop) is not
 reported: the teacher never sees a partial return, and the cut task is run again from the
@@ -48,9 +55,10 @@ from collections.abc import Callable, Mapping
 from typing import Any, SupportsFloat
 
 import gymnasium as gym
+import numpy as np
 
 from teacher_service import calls
-from teacher_service.client import TeacherClient
+from teacher_service.client import TeacherClient, ValuesNeededError
 from teacher_service.errors import NotFoundError
 from teacher_service.models import IssuedTask
 from teacher_service.retry import Backoff, retry
@@ -78,6 +86,12 @@ class CurriculumWrapper(gym.Wrapper[Any, Any, Any, Any]):
             ``options = values``.
         reconnect_timeout_s: how long a call keeps retrying while the service is away.
         prefetch: get the next task with each report (one round trip per episode).
+        value_fn: the student's value estimates, for a teacher that asks for them
+            (Self-Paced): ``value_fn(observations)`` gets the requested initial
+            observations, one per row (an array ``(n, *observation_space.shape)`` for a
+            ``Box`` space, a list of observations for another space), and returns ``n``
+            numbers, the current policy's values of them (a critic's ``V(s)``, or
+            ``Q(s, pi(s))``).
 
     Raises:
         CurriculumConfigError: an unknown classroom or student, or dimension names the env
@@ -94,8 +108,11 @@ class CurriculumWrapper(gym.Wrapper[Any, Any, Any, Any]):
         apply_task: ApplyTask | None = None,
         reconnect_timeout_s: float = 120.0,
         prefetch: bool = True,
+        value_fn: Callable[[Any], Any] | None = None,
     ) -> None:
         super().__init__(env)
+        self.value_fn = value_fn
+        self._initial_observation: np.ndarray | None = None
         self.classroom_id = classroom_id
         self.student_id = student_id
         self.apply_task = apply_task
@@ -195,6 +212,8 @@ class CurriculumWrapper(gym.Wrapper[Any, Any, Any, Any]):
                 f"(as reset options {task_options}): {error}"
             ) from error
         self.episode_return, self.episode_steps, self._ended = 0.0, 0, False
+        if self.value_fn is not None:
+            self._initial_observation = _flat(self.observation_space, obs)
         return obs, self._add_info(dict(info))
 
     def step(self, action: Any) -> tuple[Any, SupportsFloat, bool, bool, dict[str, Any]]:
@@ -212,22 +231,47 @@ class CurriculumWrapper(gym.Wrapper[Any, Any, Any, Any]):
         task = self.task
         assert task is not None
         episode_return = self.episode_return
-        ack = self._retrying(
-            lambda: self.client.report_episode(
-                self.classroom_id,
-                self.student_id,
-                task.task_id,
-                episode_return,
-                next_task=self.prefetch,
-                task=task.values,
+        value_fn = None if self.value_fn is None else self._value_estimates
+        try:
+            ack = self._retrying(
+                lambda: self.client.report_episode(
+                    self.classroom_id,
+                    self.student_id,
+                    task.task_id,
+                    episode_return,
+                    next_task=self.prefetch,
+                    task=task.values,
+                    steps=self.episode_steps,
+                    initial_observation=self._initial_observation,
+                    value_fn=value_fn,
+                )
             )
-        )
+        except ValuesNeededError as error:
+            raise CurriculumConfigError(f"{self._where()}: pass value_fn=: {error}") from None
+        except ValueError as error:
+            if self.value_fn is None and "initial observation" in str(error):
+                raise CurriculumConfigError(
+                    f"{self._where()}: the student's teacher learns from value estimates "
+                    f"({error}): pass value_fn="
+                ) from None
+            raise
         # A duplicate can only be this wrapper's own retry after a lost answer: the server
         # answers it with the next task it issued the first time.
         self._next = ack.next
         self.teacher_episodes = ack.episodes
         self.reported += 1
         self._ended = True
+
+    def _value_estimates(self, observations: np.ndarray) -> Any:
+        """``value_fn`` of requested observations, in the observation space's shape."""
+        assert self.value_fn is not None
+        space = self.observation_space
+        if isinstance(space, gym.spaces.Box):
+            return self.value_fn(observations.reshape(len(observations), *space.shape))
+        try:
+            return self.value_fn([gym.spaces.unflatten(space, row) for row in observations])
+        except NotImplementedError:  # a space gymnasium cannot unflatten: the flat rows
+            return self.value_fn(observations)
 
     def task_values(self) -> dict[str, float]:
         """The current task as ``{dimension name: value}``."""
@@ -250,3 +294,12 @@ class CurriculumWrapper(gym.Wrapper[Any, Any, Any, Any]):
         super().close()
         if self._owns_client:
             self.client.close()
+
+
+def _flat(space: gym.Space[Any], observation: Any) -> np.ndarray:
+    """``observation`` as one vector of floats (what a report sends)."""
+    try:
+        flat = gym.spaces.flatten(space, observation)
+    except NotImplementedError:  # a space gymnasium cannot flatten
+        flat = observation
+    return np.asarray(flat, dtype=np.float64).ravel()

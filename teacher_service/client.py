@@ -54,7 +54,15 @@ from teacher_service.models import (
 from teacher_service.retry import retry
 from teacher_service.teachers.prior import Prior
 
-__all__ = ["AsyncEpisodeStream", "AsyncTeacherClient", "EpisodeStream", "TeacherClient"]
+__all__ = [
+    "AsyncEpisodeStream",
+    "AsyncTeacherClient",
+    "EpisodeStream",
+    "TeacherClient",
+    "ValuesNeededError",
+]
+
+ValuesNeededError = calls.ValuesNeededError
 
 T = TypeVar("T")
 
@@ -272,17 +280,52 @@ class TeacherClient:
         reward: float,
         next_task: bool = False,
         task: Sequence[float] | np.ndarray | None = None,
+        steps: int = 0,
+        initial_observation: Any = None,
+        value_fn: calls.ValueFunction | None = None,
     ) -> ReportAck:
-        """Report one episode; safe to retry (applied once per task id)."""
-        return self._run(
-            calls.report_episode(classroom_id, student_id, task_id, reward, next_task, task)
-        )
+        """Report one episode; safe to retry (applied once per task id).
+
+        ``steps``, ``initial_observation`` and ``value_fn`` are for a teacher that learns
+        from the student's value estimates (self-paced; the others ignore them): the
+        episode's environment steps, the observation it started from, and
+        ``value_fn(observations) -> values`` (the current policy's, one per row), which
+        answers the service when this report reaches one of the teacher's update points
+        (a ValueRequest: the report is then sent again with the values). Without
+        ``value_fn`` such a request raises :class:`~teacher_service.calls.
+        ValuesNeededError`, the report not applied.
+        """
+        answer = None
+        for _ in range(calls.MAX_VALUE_ROUNDS + 1):
+            ack = self._run(
+                calls.report_episode(
+                    classroom_id,
+                    student_id,
+                    task_id,
+                    reward,
+                    next_task,
+                    task,
+                    steps,
+                    initial_observation,
+                    answer,
+                )
+            )
+            if ack.value_request is None:
+                return ack
+            answer = calls.value_answer(ack.value_request, value_fn)
+        raise calls.values_asked_too_often(calls.MAX_VALUE_ROUNDS)
 
     def episodes(
-        self, classroom_id: str, student_id: str, stream_timeout: float = 3600.0
+        self,
+        classroom_id: str,
+        student_id: str,
+        stream_timeout: float = 3600.0,
+        value_fn: calls.ValueFunction | None = None,
     ) -> EpisodeStream:
-        """An episode stream (RunEpisodes) for a training loop; use it as a context manager."""
-        return EpisodeStream(self, classroom_id, student_id, stream_timeout)
+        """An episode stream (RunEpisodes) for a training loop; use it as a context manager.
+        ``value_fn``: the student's value estimates, for a teacher that asks for them
+        (see :meth:`report_episode`)."""
+        return EpisodeStream(self, classroom_id, student_id, stream_timeout, value_fn)
 
     # -- curriculum --------------------------------------------------------------------
 
@@ -437,12 +480,19 @@ class EpisodeStream:
     """
 
     def __init__(
-        self, client: TeacherClient, classroom_id: str, student_id: str, stream_timeout: float
+        self,
+        client: TeacherClient,
+        classroom_id: str,
+        student_id: str,
+        stream_timeout: float,
+        value_fn: calls.ValueFunction | None = None,
     ) -> None:
         self.client = client
         self.classroom_id = classroom_id
         self.student_id = student_id
         self.stream_timeout = stream_timeout
+        self.value_fn = value_fn
+        """Answers the service's value requests (see :meth:`TeacherClient.report_episode`)."""
         self.last: pb.RunEpisodesResponse | None = None
         """The latest response: ``duplicate``, ``episodes``, ``curriculum_changed``."""
         self._call: _ThreadedCall | _LoopCall | None = None
@@ -521,15 +571,40 @@ class EpisodeStream:
         return self._with_retries(lambda: self._open(first_task=True))
 
     def report(
-        self, task_id: str, reward: float, task: Sequence[float] | np.ndarray | None = None
+        self,
+        task_id: str,
+        reward: float,
+        task: Sequence[float] | np.ndarray | None = None,
+        steps: int = 0,
+        initial_observation: Any = None,
     ) -> IssuedTask:
-        """Report the episode of ``task_id`` and get the next task."""
-        request = pb.RunEpisodesRequest(result=calls.result(task_id, reward, task))
+        """Report the episode of ``task_id`` and get the next task. ``steps`` and
+        ``initial_observation``: for a teacher that learns from value estimates, whose
+        requests :attr:`value_fn` answers on the stream before the next task comes."""
+        result = calls.result(task_id, reward, task, steps, initial_observation)
+        request = pb.RunEpisodesRequest(result=result)
 
         def step() -> pb.RunEpisodesResponse:
             if self._call is None:
                 self._open(first_task=False)
             assert self._call is not None
-            return self._call.exchange(request)
+            response = self._call.exchange(request)
+            for _ in range(calls.MAX_VALUE_ROUNDS):
+                if not response.HasField("value_request"):
+                    return response
+                wanted = convert.value_request_from_proto(response.value_request)
+                try:
+                    answer = calls.value_answer(wanted, self.value_fn)
+                except BaseException:
+                    self._end_call()  # the server waits for this answer: start afresh
+                    raise
+                valued = pb.RunEpisodesRequest()
+                valued.result.CopyFrom(result)
+                valued.result.values.CopyFrom(answer)
+                response = self._call.exchange(valued)
+            if response.HasField("value_request"):
+                self._end_call()
+                raise calls.values_asked_too_often(calls.MAX_VALUE_ROUNDS)
+            return response
 
         return self._with_retries(step)

@@ -17,6 +17,7 @@ on first use, in the event loop that uses it; use one client per event loop.
 from __future__ import annotations
 
 import asyncio
+import inspect
 from collections.abc import AsyncIterator, Sequence
 from pathlib import Path
 from typing import Any, TypeVar
@@ -40,6 +41,7 @@ from teacher_service.models import (
     PoolMember,
     ReportAck,
     StudentInfo,
+    ValueRequest,
 )
 from teacher_service.retry import retry_async
 from teacher_service.teachers.prior import Prior
@@ -219,17 +221,43 @@ class AsyncTeacherClient:
         reward: float,
         next_task: bool = False,
         task: Sequence[float] | np.ndarray | None = None,
+        steps: int = 0,
+        initial_observation: Any = None,
+        value_fn: calls.ValueFunction | None = None,
     ) -> ReportAck:
-        """Report one episode; safe to retry (applied once per task id)."""
-        return await self._run(
-            calls.report_episode(classroom_id, student_id, task_id, reward, next_task, task)
-        )
+        """Report one episode; safe to retry (applied once per task id). ``steps``,
+        ``initial_observation``, ``value_fn``: as the blocking client's (``value_fn`` may
+        also be a coroutine function)."""
+        answer = None
+        for _ in range(calls.MAX_VALUE_ROUNDS + 1):
+            ack = await self._run(
+                calls.report_episode(
+                    classroom_id,
+                    student_id,
+                    task_id,
+                    reward,
+                    next_task,
+                    task,
+                    steps,
+                    initial_observation,
+                    answer,
+                )
+            )
+            if ack.value_request is None:
+                return ack
+            answer = await _value_answer(ack.value_request, value_fn)
+        raise calls.values_asked_too_often(calls.MAX_VALUE_ROUNDS)
 
     def episodes(
-        self, classroom_id: str, student_id: str, stream_timeout: float = 3600.0
+        self,
+        classroom_id: str,
+        student_id: str,
+        stream_timeout: float = 3600.0,
+        value_fn: calls.ValueFunction | None = None,
     ) -> AsyncEpisodeStream:
-        """An episode stream; use it as an ``async with`` context manager."""
-        return AsyncEpisodeStream(self, classroom_id, student_id, stream_timeout)
+        """An episode stream; use it as an ``async with`` context manager. ``value_fn``:
+        as for :meth:`report_episode`."""
+        return AsyncEpisodeStream(self, classroom_id, student_id, stream_timeout, value_fn)
 
     # -- curriculum --------------------------------------------------------------------
 
@@ -292,11 +320,13 @@ class AsyncEpisodeStream:
         classroom_id: str,
         student_id: str,
         stream_timeout: float,
+        value_fn: calls.ValueFunction | None = None,
     ) -> None:
         self.client = client
         self.classroom_id = classroom_id
         self.student_id = student_id
         self.stream_timeout = stream_timeout
+        self.value_fn = value_fn
         self.last: pb.RunEpisodesResponse | None = None
         self._call: Any = None
 
@@ -366,14 +396,48 @@ class AsyncEpisodeStream:
         return await self._with_retries(lambda: self._open(first_task=True))
 
     async def report(
-        self, task_id: str, reward: float, task: Sequence[float] | np.ndarray | None = None
+        self,
+        task_id: str,
+        reward: float,
+        task: Sequence[float] | np.ndarray | None = None,
+        steps: int = 0,
+        initial_observation: Any = None,
     ) -> IssuedTask:
-        """Report the episode of ``task_id`` and get the next task."""
-        request = pb.RunEpisodesRequest(result=calls.result(task_id, reward, task))
+        """Report the episode of ``task_id`` and get the next task (``steps``,
+        ``initial_observation``: as :meth:`EpisodeStream.report`'s)."""
+        result = calls.result(task_id, reward, task, steps, initial_observation)
+        request = pb.RunEpisodesRequest(result=result)
 
         async def step() -> pb.RunEpisodesResponse:
             if self._call is None:
                 await self._open(first_task=False)
-            return await self._exchange(request)
+            response = await self._exchange(request)
+            for _ in range(calls.MAX_VALUE_ROUNDS):
+                if not response.HasField("value_request"):
+                    return response
+                wanted = convert.value_request_from_proto(response.value_request)
+                try:
+                    answer = await _value_answer(wanted, self.value_fn)
+                except BaseException:
+                    self.close()  # the server waits for this answer: start afresh
+                    raise
+                valued = pb.RunEpisodesRequest()
+                valued.result.CopyFrom(result)
+                valued.result.values.CopyFrom(answer)
+                response = await self._exchange(valued)
+            if response.HasField("value_request"):
+                self.close()
+                raise calls.values_asked_too_often(calls.MAX_VALUE_ROUNDS)
+            return response
 
         return await self._with_retries(step)
+
+
+async def _value_answer(
+    request: ValueRequest, value_fn: calls.ValueFunction | None
+) -> pb.ValueAnswer:
+    """:func:`calls.value_answer`, awaiting ``value_fn`` when it is a coroutine function."""
+    if value_fn is not None and inspect.iscoroutinefunction(value_fn):
+        values = await value_fn(request.observations)
+        return calls.value_answer(request, lambda _observations: values)
+    return calls.value_answer(request, value_fn)

@@ -30,8 +30,11 @@ from teacher_service.models import (
     ReportAck,
     StudentInfo,
     TeacherSpec,
+    ValueAnswer,
+    ValueRequest,
 )
 from teacher_service.teachers import CurriculumState, GaussianView
+from teacher_service.teachers.base import EpisodeData
 from teacher_service.teachers.gaussians import ALPMixture
 from teacher_service.teachers.prior import Prior, PriorGMM
 from teacher_service.teachers.task_space import RewardRange, TaskSpace
@@ -48,6 +51,7 @@ __all__ = [
     "classroom_to_proto",
     "curriculum_from_proto",
     "curriculum_to_proto",
+    "episode_from_proto",
     "hyperparameters_from_proto",
     "hyperparameters_to_proto",
     "plan_from_proto",
@@ -63,6 +67,8 @@ __all__ = [
     "task_to_proto",
     "teacher_spec_from_proto",
     "teacher_spec_to_proto",
+    "value_request_from_proto",
+    "value_request_to_proto",
 ]
 
 
@@ -254,7 +260,46 @@ def task_from_proto(message: pb.Task) -> IssuedTask:
 
 def report_ack_from_proto(message: pb.ReportEpisodeResponse) -> ReportAck:
     nxt = task_from_proto(message.next) if message.HasField("next") else None
-    return ReportAck(message.duplicate, int(message.episodes), message.curriculum_changed, nxt)
+    request = None
+    if message.HasField("value_request"):
+        request = value_request_from_proto(message.value_request)
+    return ReportAck(
+        message.duplicate, int(message.episodes), message.curriculum_changed, nxt, request
+    )
+
+
+def episode_from_proto(result: pb.EpisodeResult) -> tuple[EpisodeData, ValueAnswer | None]:
+    """A result's episode data and value answer (read only by a teacher that
+    ``needs_values``)."""
+    observation = None
+    if result.initial_observation:
+        observation = np.array(result.initial_observation, dtype=np.float64)
+    answer = None
+    if result.HasField("values"):
+        values = np.array(result.values.values, dtype=np.float64)
+        answer = ValueAnswer(result.values.request_id, values)
+    return EpisodeData(int(result.steps), observation), answer
+
+
+def value_request_to_proto(request: ValueRequest) -> pb.ValueRequest:
+    rows = np.asarray(request.observations, dtype=np.float64)
+    count, size = (rows.shape[0], rows.shape[1]) if rows.ndim == 2 else (0, 0)
+    return pb.ValueRequest(
+        request_id=request.request_id,
+        count=count,
+        observation_size=size,
+        observations=rows.ravel().tolist(),
+    )
+
+
+def value_request_from_proto(message: pb.ValueRequest) -> ValueRequest:
+    count, size = int(message.count), int(message.observation_size)
+    values = np.array(message.observations, dtype=np.float64)
+    if values.size != count * size:
+        raise ValueError(
+            f"a value request of {count} x {size} observations holds {values.size} values"
+        )
+    return ValueRequest(message.request_id, values.reshape(count, size))
 
 
 # -- curriculum ----------------------------------------------------------------------------

@@ -31,6 +31,8 @@ __all__ = [
     "ReportAck",
     "StudentInfo",
     "TeacherSpec",
+    "ValueAnswer",
+    "ValueRequest",
 ]
 
 DEFAULT_REWARD_RANGE = PAPER_REWARD_RANGE
@@ -110,6 +112,27 @@ class ReportAck:
     episodes: int
     curriculum_changed: bool
     next: IssuedTask | None = None
+    value_request: ValueRequest | None = None
+    """Set when the report was *not* applied: it needs the student's values of these
+    observations first (send the report again with them; the other fields are then
+    the student's unchanged state, no task)."""
+
+
+@dataclass(frozen=True, eq=False)
+class ValueRequest:
+    """The service's request for the student's value estimates (proto ``ValueRequest``)."""
+
+    request_id: str
+    observations: np.ndarray
+    """One observation per row (as the reports sent them), oldest first."""
+
+
+@dataclass(frozen=True, eq=False)
+class ValueAnswer:
+    """The student's answer to a :class:`ValueRequest`: one value per observation."""
+
+    request_id: str
+    values: np.ndarray
 
 
 @dataclass(frozen=True, eq=False)

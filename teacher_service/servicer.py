@@ -279,7 +279,11 @@ class TeacherServicer:
             result.reward,
             self._reported_task(result),
             request.next_task,
+            *convert.episode_from_proto(result),
         )
+        if ack.value_request is not None:  # not applied: the values first (ValueRequest)
+            value_request = convert.value_request_to_proto(ack.value_request)
+            return pb.ReportEpisodeResponse(value_request=value_request)
         response = pb.ReportEpisodeResponse(
             duplicate=ack.duplicate,
             episodes=ack.episodes,
@@ -324,7 +328,12 @@ class TeacherServicer:
                     result.reward,
                     self._reported_task(result),
                     True,
+                    *convert.episode_from_proto(result),
                 )
+                if ack.value_request is not None:  # the next message: this result, valued
+                    value_request = convert.value_request_to_proto(ack.value_request)
+                    yield pb.RunEpisodesResponse(value_request=value_request)
+                    continue
                 # A duplicate whose answer is no longer outstanding still gets a task to run.
                 nxt = ack.next or await registry.sample_task(classroom_id, student_id)
                 yield pb.RunEpisodesResponse(

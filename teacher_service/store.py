@@ -13,6 +13,13 @@ What is stored (schema version 5):
   advances the teacher's RNG, so a restart must re-issue in order: replay calls
   ``sample_task`` for each issue (and checks it reproduces the logged task), ``update``
   for each report, and records each assessment (a pre-test may switch the teacher).
+- ``report_data``: for a student whose teacher learns from value estimates
+  (``Teacher.needs_values``: Self-Paced), each report event's episode data: its steps,
+  its initial observation, and the value estimates the student answered when that report
+  reached an update point, so that replay applies the report exactly as it was applied.
+  Written in the same transaction as the event; other students write none. (A table
+  added without a schema bump: a server that predates it ignores it, and cannot build
+  such a student's teacher anyway, so it serves that student as unavailable.)
 - ``snapshots``: the latest ``encode_state`` of each student's teacher (plus its
   outstanding tasks), with the ``seq`` it covers. The registry writes one right after
   every refit or curriculum advance, in the same transaction as the report that caused
@@ -132,6 +139,14 @@ CREATE TABLE IF NOT EXISTS snapshots (
     seq INTEGER NOT NULL,
     state BLOB NOT NULL
 );
+CREATE TABLE IF NOT EXISTS report_data (
+    student_key INTEGER NOT NULL,
+    seq INTEGER NOT NULL,
+    steps INTEGER NOT NULL,
+    observation BLOB NOT NULL,
+    estimates BLOB,
+    PRIMARY KEY (student_key, seq)
+) WITHOUT ROWID;
 CREATE TABLE IF NOT EXISTS pool (
     classroom_id TEXT NOT NULL,
     position INTEGER NOT NULL,
@@ -593,6 +608,7 @@ class Store:
         return [
             (f"DELETE FROM events WHERE student_key IN ({keys})", (classroom_id,)),
             (f"DELETE FROM snapshots WHERE student_key IN ({keys})", (classroom_id,)),
+            (f"DELETE FROM report_data WHERE student_key IN ({keys})", (classroom_id,)),
             ("DELETE FROM students WHERE classroom_id = ?", (classroom_id,)),
             ("DELETE FROM pool WHERE classroom_id = ?", (classroom_id,)),
             ("DELETE FROM pool_versions WHERE classroom_id = ?", (classroom_id,)),
@@ -636,6 +652,17 @@ class Store:
     ) -> Op:
         blob = task.astype(np.float64).tobytes()
         return (_INSERT_EVENT, (key, seq, REPORT, task_n, blob, reward, next_n, None))
+
+    @staticmethod
+    def op_report_data(
+        key: int, seq: int, steps: int, observation: np.ndarray, estimates: np.ndarray | None
+    ) -> Op:
+        """The episode data of report event ``seq`` (a teacher that ``needs_values``):
+        its steps, its initial observation and the student's value estimates it was
+        applied with (None: none were asked for), in the same write as the event."""
+        values = None if estimates is None else estimates.astype(np.float64).tobytes()
+        blob = observation.astype(np.float64).tobytes()
+        return ("INSERT INTO report_data VALUES (?, ?, ?, ?, ?)", (key, seq, steps, blob, values))
 
     @staticmethod
     def op_assess(key: int, seq: int, kind: str, episode: int, returns: np.ndarray) -> Op:
@@ -704,6 +731,25 @@ class Store:
             (key, seq),
         ).fetchall()
         return [_event(row) for row in rows]
+
+    def report_data_after(
+        self, key: int, seq: int
+    ) -> dict[int, tuple[int, np.ndarray, np.ndarray | None]]:
+        """The episode data of a student's report events after event ``seq``, by event:
+        (steps, initial observation, value estimates or None)."""
+        rows = self._read_conn.execute(
+            "SELECT seq, steps, observation, estimates FROM report_data "
+            "WHERE student_key = ? AND seq > ? ORDER BY seq",
+            (key, seq),
+        ).fetchall()
+        return {
+            int(s): (
+                int(steps),
+                np.frombuffer(observation, dtype=np.float64).copy(),
+                None if values is None else np.frombuffer(values, dtype=np.float64).copy(),
+            )
+            for s, steps, observation, values in rows
+        }
 
     def last_reports(self, key: int, limit: int) -> list[EventRow]:
         """The ``limit`` latest report events of a student, oldest first."""

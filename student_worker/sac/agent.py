@@ -176,6 +176,20 @@ class SACAgent:
                 unit = a[0].cpu().numpy().astype(np.float64)
         return self._act_center + self._act_scale * unit
 
+    def values(self, observations: np.ndarray) -> np.ndarray:
+        """The critic's value of each observation (one per row) under the current policy:
+        ``min_k Q_k(s, tanh(mean(s)))``, the twin critics at the policy's deterministic
+        action, in fp32. What a teacher that learns from value estimates asks for (the
+        Self-Paced teacher's ``V(s_0)``; SAC here has no state-value network). Uses no
+        random stream, so asking does not change what the agent does next."""
+        with torch.inference_mode():
+            o = torch.as_tensor(
+                np.asarray(observations, dtype=np.float32).reshape(-1, self.obs_dim),
+                device=self.device,
+            )
+            q = self.critic(torch.cat((o, self.actor.deterministic(o)), dim=1)).amin(0)
+            return q.float().cpu().numpy().astype(np.float64)
+
     # -- learning -----------------------------------------------------------------------
 
     def observe(

@@ -9,7 +9,7 @@ Gymnasium environment: reset, act, step, hand the transition to the agent, and k
 from __future__ import annotations
 
 from collections.abc import Callable, Mapping
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 from typing import Any
 
 import gymnasium as gym
@@ -28,6 +28,9 @@ class EpisodeResult:
     length: int
     terminated: bool
     """True when the episode ended in a terminal state (not by time limit or budget)."""
+    initial_observation: tuple[float, ...] = field(default=(), compare=False)
+    """The observation ``reset`` returned, flattened (a teacher that learns from value
+    estimates asks for the values of these)."""
 
 
 def agent_for_env(env: gym.Env[Any, Any], **kwargs: Any) -> SACAgent:
@@ -61,6 +64,7 @@ def run_episode(
     episode. ``max_steps`` cuts the episode (counted as truncated for the schedule).
     """
     obs, _ = env.reset(seed=seed, options=dict(options) if options is not None else None)
+    initial = tuple(np.asarray(obs, dtype=np.float64).ravel().tolist())
     total, length = 0.0, 0
     terminated = truncated = False
     while not (terminated or truncated):
@@ -73,7 +77,7 @@ def run_episode(
         if learn:
             agent.observe(obs, action, float(reward), next_obs, terminated, truncated)
         obs = next_obs
-    return EpisodeResult(total, length, bool(terminated))
+    return EpisodeResult(total, length, bool(terminated), initial)
 
 
 def train(

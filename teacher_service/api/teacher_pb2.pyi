@@ -207,7 +207,8 @@ class TeacherSpec(_message.Message):
     algorithm: _builtins.str
     """One of: random, oracle, alp-gmm, in-p, in-t, in-r, again-p, again-t, again-r,
     classroom-again (classroom teaching: learns from the classroom's pool, see
-    PriorSource.classroom).
+    PriorSource.classroom), self-paced (learns from the student's value estimates, see
+    ValueRequest).
     """
     seed: _builtins.int
     """The teacher's seed; the whole sequence of tasks is a function of it and the reports."""
@@ -1173,13 +1174,37 @@ class EpisodeResult(_message.Message):
     TASK_ID_FIELD_NUMBER: _builtins.int
     REWARD_FIELD_NUMBER: _builtins.int
     TASK_FIELD_NUMBER: _builtins.int
+    STEPS_FIELD_NUMBER: _builtins.int
+    INITIAL_OBSERVATION_FIELD_NUMBER: _builtins.int
+    VALUES_FIELD_NUMBER: _builtins.int
     task_id: _builtins.str
     reward: _builtins.float
     """The episode's raw return; must be finite."""
+    steps: _builtins.int
+    """Episode data, read only by a teacher that learns from the student's value estimates
+    (self-paced, see ValueRequest); every other teacher ignores these three fields, and
+    a client may leave them empty. A report to such a teacher needs steps and
+    initial_observation (INVALID_ARGUMENT without them).
+    The environment steps the episode took (>= 1).
+    """
     @_builtins.property
     def task(self) -> _containers.RepeatedScalarFieldContainer[_builtins.float]:
         """Optional: the task values the worker ran. When present they must equal the issued
         task (a guard against mixed-up task ids).
+        """
+
+    @_builtins.property
+    def initial_observation(self) -> _containers.RepeatedScalarFieldContainer[_builtins.float]:
+        """The observation the episode started from (what the environment's reset returned),
+        flattened to one list of finite numbers (1 to 65,536 of them; a value request of the
+        teacher's whole buffer must fit in one message), of one length for every report of
+        a student between two of its teacher's updates.
+        """
+
+    @_builtins.property
+    def values(self) -> Global___ValueAnswer:
+        """The answer to the ValueRequest that the service sent in response to this same
+        result: the result is sent again with it.
         """
 
     def __init__(
@@ -1188,14 +1213,101 @@ class EpisodeResult(_message.Message):
         task_id: _builtins.str = ...,
         reward: _builtins.float = ...,
         task: _abc.Iterable[_builtins.float] | None = ...,
+        steps: _builtins.int = ...,
+        initial_observation: _abc.Iterable[_builtins.float] | None = ...,
+        values: Global___ValueAnswer | None = ...,
     ) -> None: ...
-    _HasFieldArgType: _TypeAlias = _Never  # noqa: Y015
+    _HasFieldArgType: _TypeAlias = _typing.Literal["values", b"values"]  # noqa: Y015
     def HasField(self, field_name: _HasFieldArgType) -> _builtins.bool: ...
-    _ClearFieldArgType: _TypeAlias = _typing.Literal["reward", b"reward", "task", b"task", "task_id", b"task_id"]  # noqa: Y015
+    _ClearFieldArgType: _TypeAlias = _typing.Literal["initial_observation", b"initial_observation", "reward", b"reward", "steps", b"steps", "task", b"task", "task_id", b"task_id", "values", b"values"]  # noqa: Y015
     def ClearField(self, field_name: _ClearFieldArgType) -> None: ...
     def WhichOneof(self, oneof_group: _Never) -> None: ...
 
 Global___EpisodeResult: _TypeAlias = EpisodeResult  # noqa: Y015
+
+@_typing.final
+class ValueRequest(_message.Message):
+    """Value requests: a teacher that learns from the student's value estimates (self-paced)
+    updates its curriculum at points of the student's training (self-paced: every
+    sp_update_frequency environment steps), from the values that the student's *current*
+    policy gives to the initial observations of recent episodes (EpisodeResult.
+    initial_observation, which the service keeps).
+
+    The report that reaches such a point is not applied at once. The service answers it
+    with a ValueRequest (ReportEpisodeResponse.value_request, RunEpisodesResponse.
+    value_request) and nothing else: no task, no acknowledgement, nothing stored. The
+    client computes one value per observation with its current policy (a critic: V(s), or
+    Q(s, pi(s))) and sends the same result again with EpisodeResult.values (the request_id
+    copied, the values in order). That report is applied with those values, logged with
+    them in the same durable step (a restarted service replays the logged values and never
+    asks again), and acknowledged as usual. On RunEpisodes the answer is the stream's next
+    message; each message still gets exactly one response.
+
+    A result sent again without values (a reconnect, a retry) is asked again. Values whose
+    request_id does not match the observations the service needs now (another report of
+    the same student came in between) get a new ValueRequest. A report already applied is
+    acknowledged as a duplicate, without a request. A teacher that needs no values never
+    sends one. Errors: INVALID_ARGUMENT for values that are not finite or not one per
+    requested observation.
+    """
+
+    DESCRIPTOR: _descriptor.Descriptor
+
+    REQUEST_ID_FIELD_NUMBER: _builtins.int
+    COUNT_FIELD_NUMBER: _builtins.int
+    OBSERVATION_SIZE_FIELD_NUMBER: _builtins.int
+    OBSERVATIONS_FIELD_NUMBER: _builtins.int
+    request_id: _builtins.str
+    """Copy it into ValueAnswer.request_id."""
+    count: _builtins.int
+    """The number of observations (rows) and the length of each."""
+    observation_size: _builtins.int
+    @_builtins.property
+    def observations(self) -> _containers.RepeatedScalarFieldContainer[_builtins.float]:
+        """count x observation_size values, row-major: each row as a report sent it in
+        EpisodeResult.initial_observation, oldest first.
+        """
+
+    def __init__(
+        self,
+        *,
+        request_id: _builtins.str = ...,
+        count: _builtins.int = ...,
+        observation_size: _builtins.int = ...,
+        observations: _abc.Iterable[_builtins.float] | None = ...,
+    ) -> None: ...
+    _HasFieldArgType: _TypeAlias = _Never  # noqa: Y015
+    def HasField(self, field_name: _HasFieldArgType) -> _builtins.bool: ...
+    _ClearFieldArgType: _TypeAlias = _typing.Literal["count", b"count", "observation_size", b"observation_size", "observations", b"observations", "request_id", b"request_id"]  # noqa: Y015
+    def ClearField(self, field_name: _ClearFieldArgType) -> None: ...
+    def WhichOneof(self, oneof_group: _Never) -> None: ...
+
+Global___ValueRequest: _TypeAlias = ValueRequest  # noqa: Y015
+
+@_typing.final
+class ValueAnswer(_message.Message):
+    DESCRIPTOR: _descriptor.Descriptor
+
+    REQUEST_ID_FIELD_NUMBER: _builtins.int
+    VALUES_FIELD_NUMBER: _builtins.int
+    request_id: _builtins.str
+    @_builtins.property
+    def values(self) -> _containers.RepeatedScalarFieldContainer[_builtins.float]:
+        """One finite value per requested observation, in the request's order."""
+
+    def __init__(
+        self,
+        *,
+        request_id: _builtins.str = ...,
+        values: _abc.Iterable[_builtins.float] | None = ...,
+    ) -> None: ...
+    _HasFieldArgType: _TypeAlias = _Never  # noqa: Y015
+    def HasField(self, field_name: _HasFieldArgType) -> _builtins.bool: ...
+    _ClearFieldArgType: _TypeAlias = _typing.Literal["request_id", b"request_id", "values", b"values"]  # noqa: Y015
+    def ClearField(self, field_name: _ClearFieldArgType) -> None: ...
+    def WhichOneof(self, oneof_group: _Never) -> None: ...
+
+Global___ValueAnswer: _TypeAlias = ValueAnswer  # noqa: Y015
 
 @_typing.final
 class ReportEpisodeRequest(_message.Message):
@@ -1235,6 +1347,7 @@ class ReportEpisodeResponse(_message.Message):
     EPISODES_FIELD_NUMBER: _builtins.int
     CURRICULUM_CHANGED_FIELD_NUMBER: _builtins.int
     NEXT_FIELD_NUMBER: _builtins.int
+    VALUE_REQUEST_FIELD_NUMBER: _builtins.int
     duplicate: _builtins.bool
     """True when this task_id had been reported before: acknowledged, not applied again."""
     episodes: _builtins.int
@@ -1247,6 +1360,12 @@ class ReportEpisodeResponse(_message.Message):
         issued in answer to the original report.
         """
 
+    @_builtins.property
+    def value_request(self) -> Global___ValueRequest:
+        """Set instead of everything above when the report cannot be applied before the
+        student's value estimates (see ValueRequest): send the result again with them.
+        """
+
     def __init__(
         self,
         *,
@@ -1254,10 +1373,11 @@ class ReportEpisodeResponse(_message.Message):
         episodes: _builtins.int = ...,
         curriculum_changed: _builtins.bool = ...,
         next: Global___Task | None = ...,
+        value_request: Global___ValueRequest | None = ...,
     ) -> None: ...
-    _HasFieldArgType: _TypeAlias = _typing.Literal["next", b"next"]  # noqa: Y015
+    _HasFieldArgType: _TypeAlias = _typing.Literal["next", b"next", "value_request", b"value_request"]  # noqa: Y015
     def HasField(self, field_name: _HasFieldArgType) -> _builtins.bool: ...
-    _ClearFieldArgType: _TypeAlias = _typing.Literal["curriculum_changed", b"curriculum_changed", "duplicate", b"duplicate", "episodes", b"episodes", "next", b"next"]  # noqa: Y015
+    _ClearFieldArgType: _TypeAlias = _typing.Literal["curriculum_changed", b"curriculum_changed", "duplicate", b"duplicate", "episodes", b"episodes", "next", b"next", "value_request", b"value_request"]  # noqa: Y015
     def ClearField(self, field_name: _ClearFieldArgType) -> None: ...
     def WhichOneof(self, oneof_group: _Never) -> None: ...
 
@@ -1327,6 +1447,7 @@ class RunEpisodesResponse(_message.Message):
     DUPLICATE_FIELD_NUMBER: _builtins.int
     EPISODES_FIELD_NUMBER: _builtins.int
     CURRICULUM_CHANGED_FIELD_NUMBER: _builtins.int
+    VALUE_REQUEST_FIELD_NUMBER: _builtins.int
     duplicate: _builtins.bool
     """For responses to a result: the acknowledgement of that report."""
     episodes: _builtins.int
@@ -1335,6 +1456,13 @@ class RunEpisodesResponse(_message.Message):
     def task(self) -> Global___Task:
         """The next task to run (absent only for an Open without first_task)."""
 
+    @_builtins.property
+    def value_request(self) -> Global___ValueRequest:
+        """Set instead of everything above when the report cannot be applied before the
+        student's value estimates (see ValueRequest): the stream's next message is the same
+        result with them.
+        """
+
     def __init__(
         self,
         *,
@@ -1342,10 +1470,11 @@ class RunEpisodesResponse(_message.Message):
         duplicate: _builtins.bool = ...,
         episodes: _builtins.int = ...,
         curriculum_changed: _builtins.bool = ...,
+        value_request: Global___ValueRequest | None = ...,
     ) -> None: ...
-    _HasFieldArgType: _TypeAlias = _typing.Literal["task", b"task"]  # noqa: Y015
+    _HasFieldArgType: _TypeAlias = _typing.Literal["task", b"task", "value_request", b"value_request"]  # noqa: Y015
     def HasField(self, field_name: _HasFieldArgType) -> _builtins.bool: ...
-    _ClearFieldArgType: _TypeAlias = _typing.Literal["curriculum_changed", b"curriculum_changed", "duplicate", b"duplicate", "episodes", b"episodes", "task", b"task"]  # noqa: Y015
+    _ClearFieldArgType: _TypeAlias = _typing.Literal["curriculum_changed", b"curriculum_changed", "duplicate", b"duplicate", "episodes", b"episodes", "task", b"task", "value_request", b"value_request"]  # noqa: Y015
     def ClearField(self, field_name: _ClearFieldArgType) -> None: ...
     def WhichOneof(self, oneof_group: _Never) -> None: ...
 
@@ -1371,7 +1500,9 @@ class Gaussian(_message.Message):
     alp: _builtins.float
     """Learning progress of this Gaussian (its mean's ALP coordinate)."""
     source: _builtins.str
-    """"alp-gmm" (a live fit), "in" (an expert-curriculum niche) or "oracle"."""
+    """"alp-gmm" (a live fit), "in" (an expert-curriculum niche), "oracle", or
+    "self-paced" (its one Gaussian; extra holds its kl_to_target, alpha, updates, steps).
+    """
     @_builtins.property
     def mean(self) -> _containers.RepeatedScalarFieldContainer[_builtins.float]:
         """d values."""

@@ -41,6 +41,7 @@ from teacher_service.models import (
     ReportAck,
     StudentInfo,
     TeacherSpec,
+    ValueAnswer,
 )
 from teacher_service.offload import RefitPool
 from teacher_service.registry import collector
@@ -60,6 +61,7 @@ from teacher_service.registry.validation import (
 )
 from teacher_service.store import Store, StudentRow
 from teacher_service.teachers import needs_classroom, needs_prior, teacher_hyperparameters
+from teacher_service.teachers.base import EpisodeData
 from teacher_service.teachers.classroom import FrozenPool, StoredPrior
 from teacher_service.teachers.prior import Prior
 from teacher_service.threads import name_os_thread
@@ -443,13 +445,19 @@ class Registry:
         reward: float,
         task: Sequence[float] | None = None,
         next_task: bool = False,
+        episode: EpisodeData | None = None,
+        answer: ValueAnswer | None = None,
     ) -> ReportAck:
-        """Apply one episode, once per task id (see :meth:`Episodes.report_episode`)."""
+        """Apply one episode, once per task id (see :meth:`Episodes.report_episode`);
+        ``episode`` and ``answer``: the episode data and value answer that a teacher which
+        ``needs_values`` reads."""
         self.durability.check_usable()
         student = self._loaded(classroom_id, student_id) or await self.student(
             classroom_id, student_id
         )
-        return await self.episodes.report_episode(student, task_id, reward, task, next_task)
+        return await self.episodes.report_episode(
+            student, task_id, reward, task, next_task, episode, answer
+        )
 
     def check_student(self, classroom_id: str, student_id: str) -> None:
         """Raise as a request for this student would if it does not exist (or the

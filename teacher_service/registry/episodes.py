@@ -12,16 +12,26 @@ from __future__ import annotations
 import asyncio
 from collections.abc import Callable, Sequence
 from concurrent.futures import Executor
+from dataclasses import replace
 from typing import Any, TypeVar
 
+import numpy as np
+
 from teacher_service.errors import FailedPreconditionError, NotFoundError, UnavailableError
-from teacher_service.models import IssuedTask, ReportAck
+from teacher_service.models import IssuedTask, ReportAck, ValueAnswer, ValueRequest
 from teacher_service.registry.durability import Durability, to_the_end
 from teacher_service.registry.limits import Limits
 from teacher_service.registry.student import Student
 from teacher_service.registry.validation import check_reward, check_same_task, task_number
+from teacher_service.registry.values import (
+    MAX_MESSAGE_BYTES,
+    check_value_request_fits,
+    checked_values,
+    value_request_id,
+)
 from teacher_service.store import Op, Store
 from teacher_service.teachers import encode_state
+from teacher_service.teachers.base import EpisodeData
 
 __all__ = ["Episodes"]
 
@@ -66,8 +76,17 @@ class Episodes:
         reward: float,
         task: Sequence[float] | None = None,
         next_task: bool = False,
+        episode: EpisodeData | None = None,
+        answer: ValueAnswer | None = None,
     ) -> ReportAck:
-        """Apply one episode (once per task id) and optionally issue the next task."""
+        """Apply one episode (once per task id) and optionally issue the next task.
+
+        ``episode`` (steps, initial observation) is read only for a teacher that
+        ``needs_values``. When its report reaches an update point, the report is not
+        applied: the ack carries a :class:`ValueRequest` (nothing is written), and the
+        same report sent again with the matching ``answer`` is applied with those
+        values, logged with the report (see the proto's ValueRequest).
+        """
         key, classroom_id = student.key, student.classroom.classroom_id
         n = task_number(task_id, key, student.student_id, classroom_id)
         reward = check_reward(reward, task_id)
@@ -98,22 +117,56 @@ class Episodes:
                 if task is not None:
                     issued = student.outstanding[n]
                     check_same_task(student.teacher.space, task_id, issued, task)
-                ack, ops = await self._apply(student, n, reward, next_task)
+                data = None
+                if student.teacher.needs_values:
+                    data, wanted = self._values(student, task_id, episode, answer)
+                    if wanted is not None:  # nothing applied, nothing to wait for
+                        return ReportAck(False, student.teacher.episodes, False, None, wanted)
+                ack, ops = await self._apply(student, n, reward, next_task, data)
                 write = self._queue(student, ops)
         if write is not None:
             await self.durability.committed(write)
         return ack
 
+    def _values(
+        self,
+        student: Student,
+        task_id: str,
+        episode: EpisodeData | None,
+        answer: ValueAnswer | None,
+    ) -> tuple[EpisodeData, ValueRequest | None]:
+        """(Turn held; a teacher that ``needs_values``.) The report's episode data with
+        the values it needs, or the request for them when ``answer`` does not give them."""
+        episode = episode if episode is not None else EpisodeData()
+        if episode.initial_observation is not None:
+            size = np.asarray(episode.initial_observation).size
+            bound = getattr(self.limits, "max_message_bytes", MAX_MESSAGE_BYTES)
+            check_value_request_fits(size, student.teacher.most_values(), bound)
+        wanted = student.teacher.value_request(episode)  # ValueError for bad episode data
+        if wanted is None:
+            return replace(episode, values=None), None
+        request_id = value_request_id(task_id, wanted)
+        if answer is None or answer.request_id != request_id:
+            return episode, ValueRequest(request_id, wanted)
+        return replace(episode, values=checked_values(answer.values, len(wanted))), None
+
     async def _apply(
-        self, student: Student, n: int, reward: float, next_task: bool
+        self,
+        student: Student,
+        n: int,
+        reward: float,
+        next_task: bool,
+        episode: EpisodeData | None = None,
     ) -> tuple[ReportAck, list[Op]]:
         """(Turn held.) Apply the report of task ``n``; the ack and the events to log."""
         answer = student.next_n if next_task else None
         if student.teacher.next_update_refits():
-            changed, op = await self._off_loop(student.apply_report, n, reward, answer)
+            changed, op = await self._off_loop(student.apply_report, n, reward, answer, episode)
         else:
-            changed, op = student.apply_report(n, reward, answer)
+            changed, op = student.apply_report(n, reward, answer, episode)
         ops = [op]
+        if episode is not None:
+            ops.append(student.report_data_op(episode))
         nxt = None
         if answer is not None:
             nxt, issue_op = student.issue()

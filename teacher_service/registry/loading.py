@@ -43,6 +43,7 @@ from teacher_service.store import (
     StudentRow,
 )
 from teacher_service.teachers import decode_state
+from teacher_service.teachers.base import EpisodeData
 from teacher_service.teachers.gmm_fit import Fitter
 from teacher_service.threads import name_os_thread
 
@@ -97,6 +98,9 @@ def restore(
         for event in store.assessments(row.key, after):
             assessment = _assessment(event)
             student.assessments[assessment.kind] = assessment
+    # A teacher that learns from value estimates applies each report with its episode
+    # data and the values it was answered with, as logged.
+    data = store.report_data_after(row.key, after) if teacher.needs_values else {}
     for event in store.events_after(row.key, after):
         if event.seq != student.seq + 1:
             raise StoreError(f"event log of student {row.student_id!r} has a gap at {event.seq}")
@@ -113,7 +117,16 @@ def restore(
                     f"event log of student {row.student_id!r} reports task "
                     f"{event.task_n}, which is not outstanding at event {event.seq}"
                 )
-            student.apply_report(event.task_n, event.reward, event.next_n)
+            episode = None
+            if teacher.needs_values:
+                logged = data.get(event.seq)
+                if logged is None:
+                    raise StoreError(
+                        f"report event {event.seq} of student {row.student_id!r} has no "
+                        "episode data (steps, initial observation), which its teacher needs"
+                    )
+                episode = EpisodeData(*logged)
+            student.apply_report(event.task_n, event.reward, event.next_n, episode)
         elif event.kind == ASSESS:
             student.take_assessment(_assessment(event))
     # The retry caches and the recent episodes come from the log's latest events.

@@ -37,6 +37,7 @@ from teacher_service.teachers import (
     needs_classroom,
     teacher_hyperparameters,
 )
+from teacher_service.teachers.base import EpisodeData
 from teacher_service.teachers.classroom import StoredPrior
 from teacher_service.teachers.gmm_fit import Fitter
 from teacher_service.teachers.prior import Prior
@@ -156,13 +157,20 @@ class Student:
         self.outstanding[n] = logged
         return task
 
-    def apply_report(self, n: int, reward: float, next_n: int | None) -> tuple[bool, Op]:
+    def apply_report(
+        self, n: int, reward: float, next_n: int | None, episode: EpisodeData | None = None
+    ) -> tuple[bool, Op]:
         """Apply the report of outstanding task ``n``; whether the curriculum changed.
+        ``episode``: its episode data, for a teacher that ``needs_values`` (the caller
+        logs it with :meth:`report_data_op`).
 
         May refit (:meth:`Teacher.next_update_refits`): the caller runs it off the loop then.
         """
         task = self.outstanding[n]
-        self.teacher.update(task, reward)  # raises ValueError, changing nothing
+        if episode is None:
+            self.teacher.update(task, reward)  # raises ValueError, changing nothing
+        else:
+            self.teacher.update_episode(task, reward, episode)
         del self.outstanding[n]
         self._logged()
         self.recent.append((task, reward))
@@ -172,6 +180,14 @@ class Student:
             self.teacher_version = version
             self.version += 1
         return changed, Store.op_report(self.key, self.seq, n, task, reward, next_n)
+
+    def report_data_op(self, episode: EpisodeData) -> Op:
+        """(Right after :meth:`apply_report` with ``episode``.) Its episode data, logged
+        with the report event, so that replay applies it exactly so."""
+        observation = np.asarray(episode.initial_observation, dtype=np.float64).reshape(-1)
+        values = episode.values
+        estimates = None if values is None else np.asarray(values, dtype=np.float64)
+        return Store.op_report_data(self.key, self.seq, int(episode.steps), observation, estimates)
 
     def take_assessment(self, assessment: Assessment) -> tuple[bool, bool, Op]:
         """Record an assessment (validated by the caller); (curriculum changed, restart

@@ -20,7 +20,14 @@ import numpy as np
 from teacher_service.teachers.prior import Prior
 from teacher_service.teachers.task_space import PAPER_REWARD_RANGE, RewardRange, TaskSpace
 
-__all__ = ["STATE_FORMAT", "STATE_VERSION", "CurriculumState", "GaussianView", "Teacher"]
+__all__ = [
+    "STATE_FORMAT",
+    "STATE_VERSION",
+    "CurriculumState",
+    "EpisodeData",
+    "GaussianView",
+    "Teacher",
+]
 
 STATE_FORMAT = "classroom.teacher-state"
 STATE_VERSION = 1
@@ -63,6 +70,21 @@ class CurriculumState:
     """Teacher-specific numbers (e.g. IN-R's window mean and current threshold)."""
 
 
+@dataclass(frozen=True, eq=False)
+class EpisodeData:
+    """What a report carries besides its task and return, for a teacher that reads it
+    (:attr:`Teacher.needs_values`): the episode's length and its initial observation, and
+    the student's answer to :meth:`Teacher.value_request`."""
+
+    steps: int = 0
+    """Environment steps the episode took (0: not given)."""
+    initial_observation: np.ndarray | None = None
+    """The observation the episode started from, flattened."""
+    values: np.ndarray | None = None
+    """The student's values (current policy) of the observations that
+    :meth:`Teacher.value_request` returned for this report, in that order."""
+
+
 @dataclass(frozen=True)
 class PretestAnswer:
     """What a teacher that takes a pre-test (:attr:`Teacher.takes_pretest`) answers."""
@@ -83,6 +105,27 @@ class Teacher(ABC):
     def receive_pretest(self, profile: object) -> PretestAnswer:
         """Take a pre-test's returns (only where :attr:`takes_pretest`)."""
         raise ValueError(f"teacher {self.name!r} takes no pre-test")
+
+    needs_values: ClassVar[bool] = False
+    """A teacher that reads each report's :class:`EpisodeData` (steps, initial
+    observation) and may need the student's value estimates before it can apply one
+    (:meth:`value_request`; Self-Paced). The service stores that data with the report and
+    asks the student for the values; for the other teachers it is never read."""
+
+    def value_request(self, episode: EpisodeData) -> np.ndarray | None:
+        """Observations, one per row, whose values the report of ``episode`` needs (pass
+        them in ``EpisodeData.values`` to :meth:`update_episode`); None when it needs
+        none. Changes nothing; ``ValueError`` for episode data the teacher cannot use."""
+        return None
+
+    def most_values(self) -> int:
+        """The most observations one :meth:`value_request` returns (0: it never asks)."""
+        return 0
+
+    def update_episode(self, task: object, reward: object, episode: EpisodeData) -> None:
+        """:meth:`update` with the report's :class:`EpisodeData` (which only a teacher
+        that :attr:`needs_values` reads)."""
+        self.update(task, reward)
 
     def __init__(
         self,

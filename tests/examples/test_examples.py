@@ -89,3 +89,24 @@ def test_a_vector_env_loop_counts_every_episode_once(
     assert counts["loop_episodes"] == counts["teacher_episodes"] >= 2 * 11
     # The watcher saw the first student's curriculum change while the loop ran.
     assert counts["versions"][0] == 0 and counts["versions"][-1] >= 1
+
+
+def test_sb3_sac_answers_a_self_paced_teacher_with_its_critics(
+    service: Serve, tmp_path: Path
+) -> None:
+    """The SB3 example with ``--algorithm self-paced``: an update every 80 steps, each
+    valued by SB3's critics through the wrapper's ``value_fn``."""
+    out = tmp_path / "counts.json"
+    small = ("--steps", "300", "--max-episode-steps", "40", "--learning-starts", "100")
+    hyper = json.dumps({"sp_update_frequency": 80, "sp_update_offset": 80})
+    example(
+        "sb3_stump_tracks.py",
+        *("--address", service.address, "--student", "sb3-self-paced"),
+        *("--algorithm", "self-paced", "--hyperparameters", hyper),
+        *small,
+        *("--json", str(out)),
+    )
+    counts = json.loads(out.read_text())
+    assert counts["sb3_episodes"] == counts["teacher_episodes"] == 300 // 40
+    # Steps 80, 160 and 240 are passed by episodes that end at 80, 160 and 240.
+    assert counts["value_requests"] == 3

@@ -63,6 +63,11 @@ def build(name, prior, seed=7):
     if name == "adr":  # thresholds these [0, 1.5] returns cross (the default 180 is raw walker)
         extra = {"max_reward_threshold": 0.3, "min_reward_threshold": 0.05}
     extra.update(NEURAL.get(name, {}))
+    if name == "self-paced":  # updates every 40 episodes, valued by an in-process critic
+        extra = {"sp_update_frequency": 40, "sp_update_offset": 40}
+        teacher = make_teacher(name, LOW, HIGH, seed, TOY_REWARDS, **extra)
+        teacher.set_value_estimator(lambda obs: 1.0 + np.sin(obs[:, 0] + 0.5 * obs[:, 1]))
+        return teacher
     return make_teacher(name, LOW, HIGH, seed, TOY_REWARDS, **extra)
 
 
@@ -227,6 +232,7 @@ def test_paper_defaults_are_named_hyperparameters():
         "again-t",
         "again-r",
         "classroom-again",
+        "self-paced",
         "adr",
         "covar-gmm",
         "riac",
