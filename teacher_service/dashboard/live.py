@@ -334,8 +334,8 @@ class StudentFeed:
             async with student.turn:
                 view = student.view(kept, kept)
                 # The watch's view of a change may still be on its way: the version says.
-                seen = self.view.version if self.view is not None else None
-                curriculum = curriculum or view.version != seen
+                shown = self.view.version if self.view is not None else None
+                curriculum = curriculum or view.version != shown
                 details = details_of(student.teacher, MAX_FITS, known) if curriculum else None
         self.view = view
         if details is not None:
