@@ -22,8 +22,8 @@ from teacher_service.teachers.niches import INPoolTeacher, INRewardTeacher, INTi
 from teacher_service.teachers.oracle import OracleTeacher
 from teacher_service.teachers.prior import Prior
 from teacher_service.teachers.random_teacher import RandomTeacher
-from teacher_service.teachers.self_paced import SelfPacedTeacher
 from teacher_service.teachers.riac import RIACTeacher
+from teacher_service.teachers.self_paced import SelfPacedTeacher
 from teacher_service.teachers.setter_solver import SetterSolverTeacher
 from teacher_service.teachers.task_space import PAPER_REWARD_RANGE
 
@@ -131,11 +131,11 @@ register_teacher(ClassroomAGAINTeacher, CLASSROOM, (15, 16))
 register_teacher(ADRTeacher, BASELINE, (17,))
 register_teacher(CovarGMMTeacher, BASELINE, (18,))
 register_teacher(RIACTeacher, BASELINE, (19,))
+# TeachMyAgent's Self-Paced (SPDL), slot assigned in issue 23.
+register_teacher(SelfPacedTeacher, BASELINE, (20,))
 # TeachMyAgent's GoalGAN and Setter-Solver, slots assigned in issue 23.
 register_teacher(GoalGANTeacher, BASELINE, (21,))
 register_teacher(SetterSolverTeacher, BASELINE, (22,))
-# TeachMyAgent's Self-Paced (SPDL), slot assigned in issue 23.
-register_teacher(SelfPacedTeacher, BASELINE, (20,))
 TEACHER_NAMES: tuple[str, ...] = tuple(TEACHERS)
 """The teachers registered when this module was imported (see :func:`register_teacher`)."""
 

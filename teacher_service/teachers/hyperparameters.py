@@ -189,6 +189,24 @@ HYPERPARAMETERS: dict[str, Hyperparameter] = {
     "min_region_size": Hyperparameter("int", low=0, high=_MEMORY, optional=True),
     "min_dims_range_ratio": Hyperparameter("float", low=0.0, high=1.0, noun="a fraction"),
     "discard_ratio": Hyperparameter("float", low=0.0, high=1.0, low_open=True, noun="a fraction"),
+    # TeachMyAgent's Self-Paced (SPDL; docs/teachers-in-detail.md, "Self-Paced")
+    "sp_update_frequency": _int(1),  # environment steps
+    "sp_update_offset": _int(0),
+    "alpha_offset": _int(0),  # updates
+    "zeta": Hyperparameter("float", low=0.0),
+    "max_kl": Hyperparameter("float", low=0.0, low_open=True, high=1e3),
+    "std_lower_bound": Hyperparameter("float", low=0.0, low_open=True, optional=True),
+    "kl_threshold": Hyperparameter("float", low=0.0, optional=True),
+    "max_context_buffer_size": _int(1, 100_000),  # the service bounds it with the message
+    "reset_contexts": _FLAG,
+    "initial_mean": Hyperparameter("unit_point", optional=True),
+    "initial_std": Hyperparameter("float", low=0.0, low_open=True, high=10.0, noun="a fraction"),
+    "target_mean": Hyperparameter("unit_point", optional=True),
+    "target_std": Hyperparameter("float", low=0.0, low_open=True, high=10.0, noun="a fraction"),
+    "cg_iterations": _int(1, 1000),
+    "cg_damping": Hyperparameter("float", low=0.0, high=1e6),
+    "cg_residual_tol": Hyperparameter("float", low=0.0),
+    "line_search_steps": _int(1, 1000),
     # TeachMyAgent's GoalGAN and Setter-Solver: an episode succeeds above this raw return
     "success_threshold": Hyperparameter("float"),
     # GoalGAN (docs/teachers-in-detail.md, "GoalGAN"); cost: the GAN's width and rounds
@@ -209,24 +227,6 @@ HYPERPARAMETERS: dict[str, Hyperparameter] = {
     "ss_update_frequency": _int(1),  # episodes
     "setter_loss_noise_ub": Hyperparameter("float", low=0.0, high=1.0, noun="a fraction"),
     "setter_hidden_size": _int(1, 128),
-    # TeachMyAgent's Self-Paced (SPDL; docs/teachers-in-detail.md, "Self-Paced")
-    "sp_update_frequency": _int(1),  # environment steps
-    "sp_update_offset": _int(0),
-    "alpha_offset": _int(0),  # updates
-    "zeta": Hyperparameter("float", low=0.0),
-    "max_kl": Hyperparameter("float", low=0.0, low_open=True, high=1e3),
-    "std_lower_bound": Hyperparameter("float", low=0.0, low_open=True, optional=True),
-    "kl_threshold": Hyperparameter("float", low=0.0, optional=True),
-    "max_context_buffer_size": _int(1, 100_000),  # the service bounds it with the message
-    "reset_contexts": _FLAG,
-    "initial_mean": Hyperparameter("unit_point", optional=True),
-    "initial_std": Hyperparameter("float", low=0.0, low_open=True, high=10.0, noun="a fraction"),
-    "target_mean": Hyperparameter("unit_point", optional=True),
-    "target_std": Hyperparameter("float", low=0.0, low_open=True, high=10.0, noun="a fraction"),
-    "cg_iterations": _int(1, 1000),
-    "cg_damping": Hyperparameter("float", low=0.0, high=1e6),
-    "cg_residual_tol": Hyperparameter("float", low=0.0),
-    "line_search_steps": _int(1, 1000),
 }
 """Every teacher hyperparameter by name (the same name means the same thing everywhere)."""
 
