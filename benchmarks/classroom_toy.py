@@ -65,7 +65,7 @@ def train(
     for episode in range(episodes):
         if episode == pretest_at:
             pre, at_pretest = profile(student, tasks), student.score()
-            if hasattr(teacher, "receive_pretest"):
+            if teacher.takes_pretest:
                 teacher.receive_pretest(pre)
         task = teacher.sample_task()
         teacher.update(task, student.episode(task))
