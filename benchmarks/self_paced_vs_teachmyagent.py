@@ -29,10 +29,13 @@ period scaled to the toy: every 100 steps after 200):
 
 - ``expert``: the initial Gaussian on the student's origin cell (its centre, std 10 % of
   the box), the target the whole box (TeachMyAgent's "original" expert knowledge);
-- ``random``: no expert knowledge: the initial mean uniform in the box (std 10 %).
+- ``random``: no expert knowledge: the initial mean uniform in the box (std 10 %);
+- ``expert-zeta2``: ``expert`` with zeta = 2, a pull toward the target strong enough for
+  SPDL to spread over the toy's grid (with 0.05 it stays on the cells it masters first:
+  about 2 % mastered by either implementation, a floor that compares little).
 
     python benchmarks/self_paced_vs_teachmyagent.py [--seeds 10] [--episodes 20000]
-        [--settings expert,random] [--workers 2] [--parity] [--json out.json]
+        [--settings expert,random,expert-zeta2] [--workers 2] [--parity] [--json out.json]
 
 (A standalone script: ``benchmarks/teachers_vs_teachmyagent.py`` drives its reference
 teachers by ``sample_task``/``episodic_update`` only, and SPDL needs the initial states,
@@ -86,7 +89,8 @@ UPDATE: dict[str, Any] = {"sp_update_frequency": 100, "sp_update_offset": 200}
 about 50-100 and 150 walker episodes."""
 SPDL: dict[str, Any] = {"max_kl": 0.8, "zeta": 0.05, "alpha_offset": 0}
 """TeachMyAgent's benchmark defaults (run_utils/teacher_args_handler.py)."""
-SETTINGS = ("expert", "random")
+SETTINGS = ("expert", "random", "expert-zeta2")
+ZETA = {"expert-zeta2": 2.0}
 
 
 def mirror_available(mirror: Path = MIRROR) -> bool:
@@ -155,10 +159,15 @@ def _gaussian(unit_mean: np.ndarray, std_fraction: float) -> dict[str, np.ndarra
 
 
 def make_pair(
-    root: Path, precision: str, seed: int, initial_unit_mean: np.ndarray | None
+    root: Path,
+    precision: str,
+    seed: int,
+    initial_unit_mean: np.ndarray | None,
+    zeta: float = SPDL["zeta"],
 ) -> tuple[Any, Any]:
     """(reference, ours) with the same settings; ``initial_unit_mean`` None: random."""
     cls, alpha = reference_class(root, precision)
+    spdl = {**SPDL, "zeta": zeta}
     expert = {}
     if initial_unit_mean is not None:
         expert = {
@@ -173,13 +182,13 @@ def make_pair(
         REWARD_RANGE[1],
         UPDATE["sp_update_frequency"],
         UPDATE["sp_update_offset"],
-        alpha(SPDL["alpha_offset"], SPDL["zeta"]),
-        max_kl=SPDL["max_kl"],
+        alpha(spdl["alpha_offset"], spdl["zeta"]),
+        max_kl=spdl["max_kl"],
         **expert,
     )
     mean = None if initial_unit_mean is None else [float(x) for x in initial_unit_mean]
     ours = make_teacher(
-        "self-paced", LOW, HIGH, seed, REWARD_RANGE, initial_mean=mean, **UPDATE, **SPDL
+        "self-paced", LOW, HIGH, seed, REWARD_RANGE, initial_mean=mean, **UPDATE, **spdl
     )
     return reference, ours
 
@@ -241,8 +250,9 @@ def run_job(job: Job) -> tuple[float, float]:
     """% of cells mastered at E/2 and E."""
     limit_threads(1)
     student = ToyStudent(LOW, HIGH, job.student_seed, ToyStudentConfig(grid_transform="flip"))
-    origin = student.oracle_corners()[0] if job.setting == "expert" else None
-    reference, ours = make_pair(Path(job.root), "float32", job.teacher_seed, origin)
+    origin = None if job.setting == "random" else student.oracle_corners()[0]
+    zeta = ZETA.get(job.setting, SPDL["zeta"])
+    reference, ours = make_pair(Path(job.root), "float32", job.teacher_seed, origin, zeta)
 
     def critic(observations: Any) -> np.ndarray:
         return np.array(student.profile(np.asarray(observations, dtype=np.float64)))
@@ -337,7 +347,7 @@ def main(argv: list[str] | None = None) -> int:
     parser = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     parser.add_argument("--seeds", type=int, default=10, help="seeds per setting (10)")
     parser.add_argument("--episodes", type=int, default=20_000, help="episodes per run (20000)")
-    parser.add_argument("--settings", default=",".join(SETTINGS), help="expert,random")
+    parser.add_argument("--settings", default=",".join(SETTINGS), help=", ".join(SETTINGS))
     parser.add_argument("--workers", type=int, default=2, help="processes (one per CPU)")
     parser.add_argument("--seed", type=int, default=0, help="root seed of the study")
     parser.add_argument("--parity", action="store_true", help="only the same-inputs check")
