@@ -7,9 +7,14 @@ import subprocess
 import sys
 from pathlib import Path
 
+import pytest
+
 ROOT = Path(__file__).resolve().parents[2]
 
 
+# Slow tier (the fast one stays under 10 minutes on 2 cores):
+# quick load run: about 40 s on 2 loaded cores, benchmark plumbing only.
+@pytest.mark.slow
 def test_quick_load_and_restart_print_every_row():
     args = ["--quick", "--clients", "aio", "--rates", "200"]
     result = subprocess.run(

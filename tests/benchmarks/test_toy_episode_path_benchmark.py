@@ -8,9 +8,14 @@ import subprocess
 import sys
 from pathlib import Path
 
+import pytest
+
 ROOT = Path(__file__).resolve().parents[2]
 
 
+# Slow tier (the fast one stays under 10 minutes on 2 cores):
+# about 20 s on 2 loaded cores, benchmark plumbing only.
+@pytest.mark.slow
 def test_quick_run_prints_the_cpu_the_rates_and_the_ratio(tmp_path: Path) -> None:
     out = tmp_path / "result.json"
     result = subprocess.run(

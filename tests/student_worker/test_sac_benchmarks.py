@@ -9,6 +9,9 @@ import pytest
 from benchmarks import sac_speed, walker_learning
 
 
+# Slow tier (the fast one stays under 10 minutes on 2 cores):
+# about 20 s; the calibration tests cover the timed SAC path in the fast tier.
+@pytest.mark.slow
 def test_sac_speed_prints_its_table(capsys):
     code = sac_speed.main(
         ["--no-sb3", "--rounds", "1", "--cycles", "2", "--prefill", "1000", "--precisions", "bf16"]
