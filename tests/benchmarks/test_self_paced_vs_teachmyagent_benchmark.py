@@ -10,10 +10,13 @@ import pytest
 from benchmarks import self_paced_vs_teachmyagent as bench
 
 pytest.importorskip("torch")
+# Slow tier: benchmark plumbing against an outside checkout (a development machine may
+# have one); the fast tier stays under 10 minutes on 2 cores.
 needs_mirror = pytest.mark.skipif(
     not bench.mirror_available(),
     reason=f"no TeachMyAgent checkout at {bench.MIRROR} (set TEACHMYAGENT_MIRROR)",
 )
+pytestmark = pytest.mark.slow
 
 
 @needs_mirror
