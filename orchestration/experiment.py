@@ -46,6 +46,7 @@ from orchestration.graph import Run, RunGraph, Stage, build_run_graph
 from orchestration.layout import ExperimentFolder
 from orchestration.priors import EmptyPrior, empty_prior
 from orchestration.progress import Progress, Snapshot
+from orchestration.ray_start import start_ray
 from orchestration.results import stage_done, summarise
 from orchestration.scheduler import Scheduler
 from orchestration.spec import FIRST_RUN, ExperimentSpec, spec_from_dict, spec_to_toml
@@ -383,11 +384,13 @@ def run_experiment(spec: ExperimentSpec, options: RunOptions) -> ExperimentOutco
         if options.ray_address is None:
             # address="local": a Ray of its own, even when another one runs on this
             # machine (ray.init() would join that one, or refuse num_cpus).
-            ray.init(
-                address="local",
-                num_cpus=options.num_cpus,
-                include_dashboard=False,
-                log_to_driver=True,
+            start_ray(
+                lambda: ray.init(
+                    address="local",
+                    num_cpus=options.num_cpus,
+                    include_dashboard=False,
+                    log_to_driver=True,
+                )
             )
         else:
             ray.init(address=options.ray_address)

@@ -14,11 +14,11 @@ ray = pytest.importorskip("ray")
 from orchestration.experiment import RunOptions, run_experiment  # noqa: E402
 from orchestration.graph import build_run_graph  # noqa: E402
 from orchestration.progress import Progress  # noqa: E402
+from orchestration.ray_start import start_ray  # noqa: E402
 from orchestration.report import write_report  # noqa: E402
 from orchestration.spec import spec_from_dict  # noqa: E402
 from student_worker.run_folder import RunFolder  # noqa: E402
 from teacher_service.store import Store  # noqa: E402
-from tests.ray_start import start_ray  # noqa: E402
 
 SPEC = spec_from_dict(
     {

@@ -17,8 +17,8 @@ from ray.cluster_utils import Cluster  # noqa: E402
 from orchestration.experiment import RunOptions, run_experiment  # noqa: E402
 from orchestration.graph import build_run_graph  # noqa: E402
 from orchestration.progress import Progress  # noqa: E402
+from orchestration.ray_start import start_ray  # noqa: E402
 from orchestration.spec import spec_from_dict  # noqa: E402
-from tests.ray_start import start_ray  # noqa: E402
 
 
 @pytest.fixture(scope="module")

@@ -29,9 +29,9 @@ from orchestration.cli_run import load_preset  # noqa: E402
 from orchestration.experiment import ExperimentOutcome, RunOptions, run_experiment  # noqa: E402
 from orchestration.graph import build_run_graph  # noqa: E402
 from orchestration.progress import Progress  # noqa: E402
+from orchestration.ray_start import start_ray  # noqa: E402
 from orchestration.spec import spec_from_dict  # noqa: E402
 from student_worker.run_folder import RunFolder  # noqa: E402
-from tests.ray_start import start_ray  # noqa: E402
 
 TOY = {"max_competence": 10, "mastery_threshold": 7, "grid_transform": "flip"}
 # The kill tests: one first run, a second run behind it, a baseline; long enough to

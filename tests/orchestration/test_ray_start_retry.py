@@ -1,4 +1,5 @@
-"""The tests' one retry of a Ray start that timed out (tests/ray_start.py)."""
+"""The one retry of a Ray start that timed out (orchestration/ray_start.py), which
+`classroom run` and the tests' Ray fixtures use."""
 
 from __future__ import annotations
 
@@ -6,7 +7,7 @@ import subprocess
 
 import pytest
 
-from tests.ray_start import start_ray
+from orchestration.ray_start import start_ray
 
 
 def test_a_start_that_timed_out_is_cleaned_up_and_tried_once_more():

@@ -21,6 +21,8 @@ def test_sac_speed_prints_its_table(capsys):
     assert "| ours bf16 |" in out and "env steps/s" in out
 
 
+# Slow tier too: about 14 s, the same benchmark at the other settings.
+@pytest.mark.slow
 def test_sac_speed_times_whole_bursts_at_zoo_settings(capsys):
     args = ["--settings", "zoo", "--no-sb3", "--rounds", "1", "--cycles", "10"]
     assert sac_speed.main([*args, "--prefill", "300", "--precisions", "fp32"]) == 0

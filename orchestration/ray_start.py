@@ -1,10 +1,10 @@
-"""Starting Ray in tests on a loaded 2-core machine: one retry after a slow start.
+"""Starting a local Ray on a loaded machine: one retry after a slow start.
 
 Ray gives its raylet a fixed 30 s to register with the GCS (``ray._private.node``:
-"The current node timed out during startup"); on a machine busy with the rest of the
-suite that is seen now and then. The failed start's processes are this process's
-children: they are ended by pid (never ``ray stop``, which stops every Ray on the
-machine) before the one retry.
+"The current node timed out during startup"); on a 2-core machine busy with other work
+that is seen now and then, by ``classroom run`` and by the test suite alike. The failed
+start's processes are this process's children: they are ended by pid (never ``ray stop``,
+which stops every Ray on the machine) before the one retry.
 """
 
 from __future__ import annotations
@@ -14,8 +14,6 @@ import signal
 from collections.abc import Callable
 from pathlib import Path
 from typing import TypeVar
-
-import ray
 
 __all__ = ["start_ray"]
 
@@ -44,6 +42,8 @@ def _descendants(pid: int) -> set[int]:
 def start_ray(start: Callable[[], T]) -> T:
     """``start()`` (a ``ray.init`` or a ``Cluster``), retried once if Ray's start times
     out; the first try's processes are killed before the second."""
+    import ray  # here: importing this module must not import Ray
+
     before = _descendants(os.getpid())
     try:
         return start()
