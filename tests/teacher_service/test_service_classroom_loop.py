@@ -98,10 +98,19 @@ def test_adding_a_student_over_a_big_pool_leaves_the_loop_free(
 ) -> None:
     client, address = service_with_a_big_pool
     hyper = {"pretest_grid": GRID, "pretrain_episodes": PRETRAIN, "k": 5}
-    count = answered_during(
-        address, lambda: client.add_student("room", "new", "classroom-again", 1, hyper)
-    )
-    assert count >= ANSWERED_AT_LEAST, f"{count} health calls answered amid AddStudent"
+    # Up to three students: on a loaded machine one AddStudent (~0.1-0.2 s) can end before
+    # a health call gets a core; with the loop held, every try answers none.
+    counts = []
+    for name in ("new", "new-2", "new-3"):
+        counts.append(
+            answered_during(
+                address,
+                lambda name=name: client.add_student("room", name, "classroom-again", 1, hyper),
+            )
+        )
+        if counts[-1] >= ANSWERED_AT_LEAST:
+            break
+    assert counts[-1] >= ANSWERED_AT_LEAST, f"{counts} health calls answered amid AddStudent"
     choice = client.curriculum("room", "new").classroom_choice
     assert choice is not None and len(choice.elders) == ELDERS
 

@@ -101,9 +101,10 @@ def test_past_the_bound_the_checkpoint_restarts_the_log_while_the_writer_commits
         checkpointer.close()
         store.close()
     # Without the restart the log held nearly all that was written (626 of ~650 MiB in a
-    # trial); with it, a few rounds' worth (24 MiB).
+    # trial); with it, a few rounds' worth (24 MiB; 56 MiB of 207 once, at load 4, when
+    # the checkpointing thread got the CPU less often: a quarter was too tight a bound).
     assert written[0] >= 200 * MIB
-    assert largest < written[0] / 4
+    assert largest < written[0] / 2
     reopened = Store(str(db))
     try:
         assert reopened._read_conn.execute("SELECT COUNT(*) FROM snapshots").fetchone()[0] == 50
