@@ -19,11 +19,11 @@ full_benchmark_Covar-GMM.txt``: ``--fit_rate 150 --random_percentage 10 --min_k 
 class defaults are 250, 2..10 and 20%; the command line's 150, 2..9 and 5%). Returns are
 raw, as TeachMyAgent's teacher controller gives them without ``--scale_reward`` (which
 no benchmark run sets); ``scale_reward=True`` maps them onto [0, 1] with the classroom's
-reward range. The fits are the ALP-GMM refit (:mod:`gmm_fit`: one EM
+reward range. The fits are the ALP-GMM refit job (:mod:`gmm_fit`: one EM
 initialisation per k, seeded with the teacher's seed as the reference's
-``GaussianMixture(random_state=seed)``), so they run off the service's event loop and
-in its refit workers like ALP-GMM's. docs/teachers-in-detail.md ("Covar-GMM") lists the
-details and their sources.
+``GaussianMixture(random_state=seed)``), on scikit-learn by default, so they run off the
+service's event loop and in its refit workers like ALP-GMM's. docs/teachers-in-detail.md
+("Covar-GMM") lists the details and their sources.
 """
 
 from __future__ import annotations
@@ -145,7 +145,7 @@ class CovarGMMTeacher(Teacher):
         absolute_lp: bool = False,
         scale_reward: bool = False,
         em_max_iter: int = 100,
-        gmm_backend: str = "numpy",
+        gmm_backend: str = "sklearn",
     ) -> None:
         """
         Args:
@@ -162,7 +162,10 @@ class CovarGMMTeacher(Teacher):
             scale_reward: fit returns mapped onto [0, 1] by ``reward_range``
                 (TeachMyAgent's ``--scale_reward``); False (its default) fits raw returns.
             em_max_iter: EM iterations per fit (scikit-learn's default, the reference's).
-            gmm_backend: ``"numpy"`` or ``"sklearn"`` (see :mod:`gmm_fit`).
+            gmm_backend: ``"sklearn"`` (the default: the reference's own fits) or
+                ``"numpy"`` (see :mod:`gmm_fit`; on Covar-GMM's windows it breaks ties of
+                its k-means++ seeding otherwise than scikit-learn, and the toy scored
+                1.7 points lower with it, see docs/teachers-in-detail.md).
         """
         super().__init__(low, high, seed, reward_range)
         if not 0.0 <= float(rho) <= 1.0:

@@ -39,7 +39,7 @@ def test_defaults_are_the_benchmarks():
         "absolute_lp": False,
         "scale_reward": False,
         "em_max_iter": 100,
-        "gmm_backend": "numpy",
+        "gmm_backend": "sklearn",
     }
 
 
@@ -137,9 +137,9 @@ def test_refits_go_through_the_fitter_as_a_small_picklable_job():
 
 
 def test_it_learns_the_toy_and_is_deterministic():
-    runs = [drive(covar(seed=3), toy(), 1500) for _ in range(2)]
+    runs = [drive(covar(seed=3, **FAST), toy(), 600) for _ in range(2)]
     np.testing.assert_array_equal(runs[0], runs[1])
-    assert not np.array_equal(runs[0], drive(covar(seed=4), toy(), 1500))
+    assert not np.array_equal(runs[0], drive(covar(seed=4, **FAST), toy(), 600))
     teacher, student = covar(seed=3), toy()
     drive(teacher, student, 3000)
     assert teacher.fit_count == 20 and student.score() > 5
