@@ -11,6 +11,8 @@ import pytest
 
 from benchmarks import teachers_vs_teachmyagent as bench
 
+# Slow tier: benchmark plumbing against an outside checkout (a development machine may
+# have one); the fast tier stays under 10 minutes on 2 cores.
 needs_mirror = pytest.mark.skipif(
     not bench.mirror_available(),
     reason=f"no TeachMyAgent checkout at {bench.MIRROR} (set TEACHMYAGENT_MIRROR)",
@@ -18,6 +20,7 @@ needs_mirror = pytest.mark.skipif(
 
 
 @needs_mirror
+@pytest.mark.slow
 def test_every_pairing_runs_and_is_reported(capsys, tmp_path):
     teachers = ["adr", "covar-gmm"]
     if importlib.util.find_spec("treelib") is not None:
@@ -35,6 +38,7 @@ def test_every_pairing_runs_and_is_reported(capsys, tmp_path):
 
 
 @needs_mirror
+@pytest.mark.slow
 def test_the_reference_is_loaded_from_the_checkout_with_the_gym_shim(tmp_path):
     root = bench.extract_reference(tmp_path)
     assert (root / "TeachMyAgent/teachers/algos/adr.py").exists()
