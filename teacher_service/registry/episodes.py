@@ -24,7 +24,6 @@ from teacher_service.registry.limits import Limits
 from teacher_service.registry.student import Student
 from teacher_service.registry.validation import check_reward, check_same_task, task_number
 from teacher_service.registry.values import (
-    MAX_MESSAGE_BYTES,
     check_value_request_fits,
     checked_values,
     value_request_id,
@@ -140,8 +139,9 @@ class Episodes:
         episode = episode if episode is not None else EpisodeData()
         if episode.initial_observation is not None:
             size = np.asarray(episode.initial_observation).size
-            bound = getattr(self.limits, "max_message_bytes", MAX_MESSAGE_BYTES)
-            check_value_request_fits(size, student.teacher.most_values(), bound)
+            check_value_request_fits(
+                size, student.teacher.most_values(), self.limits.max_message_bytes
+            )
         wanted = student.teacher.value_request(episode)  # ValueError for bad episode data
         if wanted is None:
             return replace(episode, values=None), None

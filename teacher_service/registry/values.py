@@ -23,11 +23,7 @@ from collections.abc import Sequence
 
 import numpy as np
 
-__all__ = ["MAX_MESSAGE_BYTES", "check_value_request_fits", "checked_values", "value_request_id"]
-
-MAX_MESSAGE_BYTES = 16 * 1024 * 1024
-"""The service's default message limit (grpc's max send and receive length), for a
-registry whose limits do not say."""
+__all__ = ["check_value_request_fits", "checked_values", "value_request_id"]
 
 _REQUEST_OVERHEAD_BYTES = 512
 """More than a value request's fields other than its observations take."""
