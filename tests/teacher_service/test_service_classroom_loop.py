@@ -93,6 +93,9 @@ def answered_during(address: str, big_call: Callable[[], Any]) -> int:
     return sum(1 for b, e in answered if b > start + quarter and e < end - quarter)
 
 
+# Slow tier: timing-sensitive on a loaded 2-core machine (it failed a fresh-clone run
+# even with three tries); the FINAL-assessment test below stays in the fast tier.
+@pytest.mark.slow
 def test_adding_a_student_over_a_big_pool_leaves_the_loop_free(
     service_with_a_big_pool: tuple[TeacherClient, str],
 ) -> None:
