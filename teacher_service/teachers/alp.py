@@ -2,20 +2,41 @@
 
 ``alp_new = |r_new - r_old|`` where ``r_old`` is the (normalised) return of the nearest
 previously seen task, exact Euclidean 1-NN over every (task, return) pair so far. The
-history grows to tens of thousands of episodes per student, so the nearest neighbour is
-found with a KD-tree over most of the history plus a brute-force scan of the few points
-added since the tree was last rebuilt. The tree is rebuilt when that unindexed tail
-exceeds ``O(sqrt(n))`` points, which keeps both the scan and the amortised rebuild cost
-sub-linear per episode.
+history grows to tens of thousands of episodes per student.
 
-That tree-plus-tail search is *the* definition of the neighbour chosen, ties included
-(the tree's pick among equidistant points, then the tail only if strictly nearer). A
-short history (up to :data:`BRUTE_FORCE_MAX` points) is searched faster by one
-vectorised scan of every point, which returns the same neighbour whenever it is clear:
-nearer than every other point by a relative margin far above round-off. When it is not
-(exact duplicates, e.g. tasks clipped onto a corner of the box, or a near-tie), the
-tree-plus-tail search decides, as before; the tree is built on demand from the same
-points, so it is the tree the rebuild schedule implies. See docs/teachers-in-detail.md.
+The reference search, *the* definition of the neighbour chosen, ties included, is a
+KD-tree over most of the history plus a brute-force scan of the few points added since
+the tree was last rebuilt (the tree's pick among equidistant points, then the tail only
+if strictly nearer). The tree is rebuilt when that unindexed tail exceeds ``O(sqrt(n))``
+points; it is built from those points, with fixed build options, when a search first
+needs it.
+
+Two faster searches answer first, and only when their nearest point is *clear*: nearer
+than every other point by a relative margin (:data:`_CLEAR_MARGIN`) far above round-off,
+so every exact search, the reference included, picks it. When it is not (exact
+duplicates, e.g. tasks clipped onto a corner of the box, equidistant ties, near-ties, or
+a neighbour out of reach) the reference search decides, so the neighbour, and ALP, stay
+bit for bit those of the reference.
+
+* Up to :data:`BRUTE_FORCE_MAX` points: one vectorised numpy scan of every point.
+* Longer histories of up to :data:`GRID_MAX_DIM` dimensions: a uniform grid of cubic
+  cells (:class:`_Grid`), built from the whole history when it first outgrows
+  ``BRUTE_FORCE_MAX`` and then filled point by point (no tail). Its origin is the
+  points' lower corner; its cell size gives about two distinct points in an average
+  point's cell (from the bounding box, halved while clusters crowd the cells), and it is
+  re-sized once that reaches six. Later points outside the first points' box go to the
+  nearest boundary cell (coordinates clamped), which keeps the stop rule exact. A search
+  visits rings of cells of growing Chebyshev radius around the query's (clamped) cell
+  and stops once the nearest point found is nearer than any unvisited cell can be (a
+  face of the searched cube, with a small absolute slack for round-off); past a budget
+  of cells (:data:`_GRID_CELL_BUDGET`) it leaves the query to the reference. The search
+  is plain Python over dicts and ``math.dist``: a few microseconds where one
+  ``cKDTree.query`` costs tens (benchmarks/service_load/alp-grid-search.txt).
+* More dimensions: the reference search itself (a cell's neighbourhood grows as 3**dim).
+
+Nothing of the grid is stored: :meth:`ALPHistory.to_state` keeps ``tasks``, ``rewards``,
+``alps`` and ``indexed`` as before, and a restored history builds its own grid. See
+docs/teachers-in-detail.md.
 """
 
 from __future__ import annotations
@@ -44,8 +65,9 @@ exact search (the KD-tree's included) picks it."""
 GRID_MAX_DIM = 3
 """Histories of tasks of up to this many dimensions are searched with the exact grid past
 :data:`BRUTE_FORCE_MAX` points; in more dimensions every search queries the KD-tree. A
-cell's neighbourhood grows as ``3**dim`` cells, and at 4 dimensions the grid no longer
-beats one ``cKDTree.query`` call (benchmarks/service_load/alp-grid-search.txt)."""
+cell's neighbourhood grows as ``3**dim`` cells: measured at 10k uniform points the grid
+is about 6x faster than one ``cKDTree.query`` call in 1-D, 3.5x in 2-D, 1.8x in 3-D, even
+in 4-D and 2x slower in 5-D (benchmarks/service_load/alp-grid-search.txt)."""
 
 _GRID_POINTS_PER_CELL = 2.0
 """Cell size target: the number of distinct points in the cell of an average point."""
