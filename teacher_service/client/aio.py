@@ -1,4 +1,4 @@
-"""``AsyncTeacherClient``: :class:`~teacher_service.client.sync.TeacherClient` for asyncio code.
+"""``AsyncTeacherClient``: the Python client of the teacher service, on grpc.aio.
 
 >>> async with AsyncTeacherClient("127.0.0.1:50051") as client:
 ...     task = await client.sample_task("walker", "s0")
@@ -9,24 +9,37 @@
 ...     async for view in client.watch_curriculum("walker", "s0", timeout=60):
 ...         print(view.state.version)
 
-Same methods, arguments and errors as the blocking client, as coroutines, on grpc.aio. The
-channel (and its retry policy, from :class:`~teacher_service.client.channel.ChannelConfig`) is made
-on first use, in the event loop that uses it; use one client per event loop.
+This module is the client's one implementation: each RPC's request is built, sent and its
+answer read in the method that calls it. The blocking
+:class:`~teacher_service.client.sync.TeacherClient` has the same methods, arguments,
+docstrings and errors because it drives these coroutines (one typed line a method), so a
+new unary RPC is written here, plus that one line in :mod:`.sync`.
+
+Every call carries a deadline (``timeout``). Unary calls that are safe to repeat are
+retried on UNAVAILABLE by gRPC itself, from the retry policy in the channel's service
+config (:mod:`teacher_service.client.channel`); the episode stream, which gRPC cannot retry
+once it has answered, reconnects through :func:`teacher_service.client.retry.retry_async`
+and re-sends its last report. Server errors come back as the domain exceptions of
+:mod:`teacher_service.errors` (``ValueError`` for INVALID_ARGUMENT).
+
+The channel is made on first use, in the event loop that uses it (grpc.aio channels
+belong to their loop): use one client per event loop.
 """
 
 from __future__ import annotations
 
 import asyncio
 import inspect
-from collections.abc import AsyncIterator, Sequence
+from collections.abc import AsyncIterator, Awaitable, Callable, Sequence
 from pathlib import Path
-from typing import Any, TypeVar
+from typing import Any
 
 import grpc
 import numpy as np
-from grpc_health.v1 import health_pb2_grpc
+from grpc_health.v1 import health_pb2, health_pb2_grpc
 
 from teacher_service import convert
+from teacher_service.api import SERVICE_NAME
 from teacher_service.api import teacher_pb2 as pb
 from teacher_service.api import teacher_pb2_grpc as pb_grpc
 from teacher_service.client import calls
@@ -35,6 +48,7 @@ from teacher_service.client.retry import retry_async
 from teacher_service.errors import error_for
 from teacher_service.models import (
     DEFAULT_REWARD_RANGE,
+    Assessment,
     AssessmentAck,
     AssessmentPlan,
     ClassroomInfo,
@@ -49,11 +63,10 @@ from teacher_service.teachers.prior import Prior
 
 __all__ = ["AsyncEpisodeStream", "AsyncTeacherClient"]
 
-T = TypeVar("T")
-
 
 class AsyncTeacherClient:
-    """A grpc.aio connection to one teacher service; arguments as :class:`TeacherClient`."""
+    """A grpc.aio connection to one teacher service; arguments as
+    :class:`~teacher_service.client.sync.TeacherClient`'s. Pickles as its configuration."""
 
     def __init__(
         self,
@@ -70,9 +83,29 @@ class AsyncTeacherClient:
         )
         self.address = address
         self.timeout = timeout
+        self.retries = self.config.retries
+        self.backoff_s = backoff_s
         self._channel: grpc.aio.Channel | None = None
         self._stub: Any = None
         self._health: Any = None
+
+    @classmethod
+    def from_config(cls, config: ChannelConfig) -> AsyncTeacherClient:
+        return cls(
+            config.address,
+            config.token,
+            config.tls,
+            config.timeout,
+            config.retries,
+            config.backoff_s,
+            config.tls_server_name,
+        )
+
+    def __reduce__(self) -> tuple[Any, ...]:
+        # A gRPC channel cannot cross processes (or event loops); its configuration can.
+        return (AsyncTeacherClient.from_config, (self.config,))
+
+    # -- plumbing ------------------------------------------------------------------------
 
     def _connect(self) -> grpc.aio.Channel:
         if self._channel is None:
@@ -81,10 +114,19 @@ class AsyncTeacherClient:
             self._health = health_pb2_grpc.HealthStub(self._channel)
         return self._channel
 
+    @property
+    def _teacher(self) -> Any:
+        """The TeacherService stub (its channel made on first use, in the running loop)."""
+        if self._stub is None:
+            self._connect()
+        return self._stub
+
     async def close(self) -> None:
+        """Close the channel (a later call opens another)."""
         if self._channel is not None:
             await self._channel.close()
         self._channel = None
+        self._stub = self._health = None
 
     async def __aenter__(self) -> AsyncTeacherClient:
         return self
@@ -92,25 +134,26 @@ class AsyncTeacherClient:
     async def __aexit__(self, *exc: object) -> None:
         await self.close()
 
-    async def _run(self, call: calls.Unary[T]) -> T:
-        self._connect()
-        stub = self._health if call.health else self._stub
+    async def _send(self, rpc: Callable[..., Awaitable[Any]], request: Any) -> Any:
+        """``rpc(request)`` with the client's deadline and token (the channel retries it
+        where that is safe): its answer, or the server's error as a domain exception."""
         try:
-            response = await getattr(stub, call.method)(
-                call.request, timeout=self.timeout, metadata=self.config.metadata
-            )
+            return await rpc(request, timeout=self.timeout, metadata=self.config.metadata)
         except grpc.RpcError as error:
             raise error_for(error.code(), error.details() or "") from None
-        return call.read(response)
 
     # -- health ----------------------------------------------------------------------
 
     async def health(self) -> str:
         """``"SERVING"`` or ``"NOT_SERVING"`` (health needs no token)."""
-        return await self._run(calls.health())
+        self._connect()
+        request = health_pb2.HealthCheckRequest(service=SERVICE_NAME)
+        response = await self._send(self._health.Check, request)
+        return str(health_pb2.HealthCheckResponse.ServingStatus.Name(response.status))
 
     async def wait_ready(self, timeout: float = 10.0) -> None:
-        """Wait until the channel connects (e.g. right after starting a server)."""
+        """Wait until the channel connects (e.g. right after starting a server); raises
+        ``TimeoutError`` after ``timeout`` seconds."""
         await asyncio.wait_for(self._connect().channel_ready(), timeout)
 
     # -- classrooms and students -----------------------------------------------------
@@ -123,16 +166,25 @@ class AsyncTeacherClient:
         names: Sequence[str] = (),
         reward_range: Sequence[float] = DEFAULT_REWARD_RANGE,
     ) -> ClassroomInfo:
-        return await self._run(calls.create_classroom(classroom_id, low, high, names, reward_range))
+        request = pb.CreateClassroomRequest(
+            classroom_id=classroom_id,
+            task_space=pb.TaskSpace(names=list(names), low=list(low), high=list(high)),
+            reward_range=pb.RewardRange(low=reward_range[0], high=reward_range[1]),
+        )
+        response = await self._send(self._teacher.CreateClassroom, request)
+        return convert.classroom_from_proto(response)
 
     async def get_classroom(self, classroom_id: str) -> ClassroomInfo:
-        return await self._run(calls.get_classroom(classroom_id))
+        request = pb.GetClassroomRequest(classroom_id=classroom_id)
+        return convert.classroom_from_proto(await self._send(self._teacher.GetClassroom, request))
 
     async def list_classrooms(self) -> list[ClassroomInfo]:
-        return await self._run(calls.list_classrooms())
+        response = await self._send(self._teacher.ListClassrooms, pb.ListClassroomsRequest())
+        return [convert.classroom_from_proto(c) for c in response.classrooms]
 
     async def delete_classroom(self, classroom_id: str) -> None:
-        await self._run(calls.delete_classroom(classroom_id))
+        request = pb.DeleteClassroomRequest(classroom_id=classroom_id)
+        await self._send(self._teacher.DeleteClassroom, request)
 
     async def add_student(
         self,
@@ -153,29 +205,41 @@ class AsyncTeacherClient:
         student's pre-test follows its hyperparameters ``pretest_grid`` and
         ``pretrain_episodes``, which must be the elders' (a plan only adds its ``kind``
         and ``join_pool``)."""
-        return await self._run(
-            calls.add_student(
-                classroom_id,
-                student_id,
-                algorithm,
-                seed,
-                hyperparameters,
-                prior_from,
-                prior,
-                from_pool,
-                assessments,
-            )
+        request = pb.AddStudentRequest(
+            classroom_id=classroom_id,
+            student_id=student_id,
+            teacher=pb.TeacherSpec(
+                algorithm=algorithm,
+                seed=seed,
+                hyperparameters=convert.hyperparameters_to_proto(hyperparameters or {}),
+            ),
         )
+        if prior_from is not None:
+            request.prior.from_student = prior_from
+        elif prior is not None:
+            if not isinstance(prior, Prior):
+                raise TypeError(
+                    f"prior must be a Prior (export_prior() returns one; Prior.from_dict "
+                    f"parses its JSON form), got {type(prior).__name__}"
+                )
+            request.prior.uploaded.CopyFrom(convert.prior_to_proto(prior))
+        elif from_pool is not None:
+            request.prior.classroom.kinds.extend(from_pool)
+        if assessments is not None:
+            request.assessments.CopyFrom(convert.plan_to_proto(assessments))
+        return convert.student_from_proto(await self._send(self._teacher.AddStudent, request))
 
     async def get_student(self, classroom_id: str, student_id: str) -> StudentInfo:
-        return await self._run(calls.get_student(classroom_id, student_id))
+        request = pb.GetStudentRequest(classroom_id=classroom_id, student_id=student_id)
+        return convert.student_from_proto(await self._send(self._teacher.GetStudent, request))
 
     # -- classroom teaching ------------------------------------------------------------
 
     async def assessment_plan(self, classroom_id: str, student_id: str) -> AssessmentPlan:
         """The student's assessment plan with its pre-test tasks (``tasks``, shape (n, d))
         and the assessments it has taken (``taken``)."""
-        return await self._run(calls.assessment_plan(classroom_id, student_id))
+        request = pb.GetAssessmentPlanRequest(classroom_id=classroom_id, student_id=student_id)
+        return convert.plan_from_proto(await self._send(self._teacher.GetAssessmentPlan, request))
 
     async def report_assessment(
         self,
@@ -187,32 +251,47 @@ class AsyncTeacherClient:
     ) -> AssessmentAck:
         """Record an assessment (``kind``: ``"pretest"`` or ``"final"``): the returns on
         the pre-test tasks at ``episode``; safe to retry (a repeat is a duplicate)."""
-        return await self._run(
-            calls.report_assessment(classroom_id, student_id, kind, episode, returns)
+        assessment = Assessment(kind, int(episode), np.asarray(returns, dtype=np.float64))
+        request = pb.ReportAssessmentRequest(
+            classroom_id=classroom_id,
+            student_id=student_id,
+            assessment=convert.assessment_to_proto(assessment),
         )
+        response = await self._send(self._teacher.ReportAssessment, request)
+        return convert.assessment_ack_from_proto(response)
 
     async def add_to_pool(self, classroom_id: str, student_id: str) -> PoolMember:
         """Make the student an elder of its classroom's pool."""
-        return await self._run(calls.add_to_pool(classroom_id, student_id))
+        request = pb.AddToPoolRequest(classroom_id=classroom_id, student_id=student_id)
+        return convert.pool_member_from_proto(await self._send(self._teacher.AddToPool, request))
 
     async def pool(self, classroom_id: str) -> list[PoolMember]:
         """The classroom's elders, in the order they joined (GetPool, page by page)."""
         members: list[PoolMember] = []
         start = 0
         while True:
-            page, following = await self._run(calls.pool_page(classroom_id, start))
-            members.extend(page)
-            start = calls.next_pool_page(start, following)
-            if not start:
+            request = pb.GetPoolRequest(classroom_id=classroom_id, start=start)
+            page = await self._send(self._teacher.GetPool, request)
+            members.extend(convert.pool_member_from_proto(m) for m in page.members)
+            if not page.next_start:
                 return members
+            if page.next_start <= start:  # a server that sent the same page again
+                raise ValueError(f"GetPool paged back from {start} to {page.next_start}")
+            start = int(page.next_start)
 
     # -- tasks and episodes ------------------------------------------------------------
 
     async def sample_task(
         self, classroom_id: str, student_id: str, request_id: str | None = None
     ) -> IssuedTask:
-        """A new task; a retry with the same ``request_id`` gets the same task back."""
-        return await self._run(calls.sample_task(classroom_id, student_id, request_id))
+        """A new task; retries of this call (same ``request_id``, a fresh one by default)
+        get the same task back, so pass your own when you retry it yourself."""
+        request = pb.SampleTaskRequest(
+            classroom_id=classroom_id,
+            student_id=student_id,
+            request_id=request_id or calls.new_request_id(),
+        )
+        return convert.task_from_proto(await self._send(self._teacher.SampleTask, request))
 
     async def report_episode(
         self,
@@ -227,28 +306,30 @@ class AsyncTeacherClient:
         value_fn: calls.ValueFunction | None = None,
         success: bool | None = None,
     ) -> ReportAck:
-        """Report one episode; safe to retry (applied once per task id). ``steps``,
-        ``initial_observation``, ``value_fn``, ``success``: as the blocking client's
-        (``value_fn`` may also be a coroutine function)."""
-        answer = None
+        """Report one episode; safe to retry (applied once per task id).
+
+        ``steps``, ``initial_observation`` and ``value_fn`` are for a teacher that learns
+        from the student's value estimates (self-paced; the others ignore them): the
+        episode's environment steps, the observation it started from, and
+        ``value_fn(observations) -> values`` (the current policy's, one per row), which
+        answers the service when this report reaches one of the teacher's update points
+        (a ValueRequest: the report is then sent again with the values). Without
+        ``value_fn`` such a request raises :class:`~teacher_service.client.calls.
+        ValuesNeededError`, the report not applied. ``success``: whether the episode
+        reached its goal, for a teacher that learns from a binary success (goal-gan,
+        setter-solver); None leaves it to the teacher's ``success_threshold``. The
+        asyncio client also takes a coroutine function as ``value_fn``.
+        """
+        result = calls.result(task_id, reward, task, steps, initial_observation, success=success)
+        request = pb.ReportEpisodeRequest(
+            classroom_id=classroom_id, student_id=student_id, result=result, next_task=next_task
+        )
         for _ in range(calls.MAX_VALUE_ROUNDS + 1):
-            ack = await self._run(
-                calls.report_episode(
-                    classroom_id,
-                    student_id,
-                    task_id,
-                    reward,
-                    next_task,
-                    task,
-                    steps,
-                    initial_observation,
-                    answer,
-                    success,
-                )
-            )
+            response = await self._send(self._teacher.ReportEpisode, request)
+            ack = convert.report_ack_from_proto(response)
             if ack.value_request is None:
                 return ack
-            answer = await _value_answer(ack.value_request, value_fn)
+            request.result.values.CopyFrom(await _value_answer(ack.value_request, value_fn))
         raise calls.values_asked_too_often(calls.MAX_VALUE_ROUNDS)
 
     def episodes(
@@ -258,8 +339,9 @@ class AsyncTeacherClient:
         stream_timeout: float = 3600.0,
         value_fn: calls.ValueFunction | None = None,
     ) -> AsyncEpisodeStream:
-        """An episode stream; use it as an ``async with`` context manager. ``value_fn``:
-        as for :meth:`report_episode`."""
+        """An episode stream (RunEpisodes) for a training loop; use it as a context manager
+        (``async with``). ``value_fn``: the student's value estimates, for a teacher that
+        asks for them (see :meth:`report_episode`)."""
         return AsyncEpisodeStream(self, classroom_id, student_id, stream_timeout, value_fn)
 
     # -- curriculum --------------------------------------------------------------------
@@ -267,11 +349,16 @@ class AsyncTeacherClient:
     async def curriculum(
         self, classroom_id: str, student_id: str, recent: int = 100
     ) -> CurriculumView:
-        return await self._run(calls.curriculum(classroom_id, student_id, recent))
+        request = pb.GetCurriculumStateRequest(
+            classroom_id=classroom_id, student_id=student_id, recent_limit=recent
+        )
+        response = await self._send(self._teacher.GetCurriculumState, request)
+        return convert.curriculum_from_proto(response)
 
     async def export_prior(self, classroom_id: str, student_id: str) -> Prior:
         """The student's C_raw/R_raw prior, as ``teacher.export_prior()`` returns it."""
-        return await self._run(calls.export_prior(classroom_id, student_id))
+        request = pb.ExportPriorRequest(classroom_id=classroom_id, student_id=student_id)
+        return convert.prior_from_proto(await self._send(self._teacher.ExportPrior, request))
 
     async def watch_curriculum(
         self, classroom_id: str, student_id: str, recent: int = 0, timeout: float = 3600.0
@@ -280,11 +367,11 @@ class AsyncTeacherClient:
 
         A server that stops (or loses its store) ends it with :class:`UnavailableError`:
         watch again, on the next server."""
-        self._connect()
-        call = self._stub.WatchCurriculum(
-            calls.watch_request(classroom_id, student_id, recent),
-            timeout=timeout,
-            metadata=self.config.metadata,
+        request = pb.WatchCurriculumRequest(
+            classroom_id=classroom_id, student_id=student_id, recent_limit=recent
+        )
+        call = self._teacher.WatchCurriculum(
+            request, timeout=timeout, metadata=self.config.metadata
         )
         try:
             async for message in call:
@@ -300,13 +387,17 @@ class AsyncTeacherClient:
 class _StreamBroke(Exception):
     """The episode stream ended without an answer; reopen it."""
 
-    def __init__(self, code: grpc.StatusCode, details: str) -> None:
+    def __init__(self, code: grpc.StatusCode, details: str, unsent: bool = False) -> None:
         super().__init__(details)
         self.code = code
         self.details = details
+        self.unsent = unsent
+        """grpc.aio could not send the message, and put its own INTERNAL status in place
+        of the call's (see :meth:`AsyncEpisodeStream._refusal`)."""
 
 
 def _stream_transient(error: BaseException) -> bool:
+    """What reopens an episode stream: the server went away, or the stream's deadline."""
     return isinstance(error, _StreamBroke) and error.code in (
         grpc.StatusCode.UNAVAILABLE,
         grpc.StatusCode.DEADLINE_EXCEEDED,
@@ -314,8 +405,12 @@ def _stream_transient(error: BaseException) -> bool:
 
 
 class AsyncEpisodeStream:
-    """:class:`~teacher_service.client.sync.EpisodeStream` for asyncio: ``await first()``, then
-    ``await report()`` per episode; reopens (and re-sends the report) when it breaks."""
+    """One student's RunEpisodes stream: ``first()``, then ``report()`` per episode.
+
+    The stream lives at most ``stream_timeout`` seconds (its deadline); when it breaks
+    (UNAVAILABLE, or that deadline) :meth:`report` reopens it and re-sends the report,
+    which the server applies once and answers with the same next task.
+    """
 
     def __init__(
         self,
@@ -330,7 +425,9 @@ class AsyncEpisodeStream:
         self.student_id = student_id
         self.stream_timeout = stream_timeout
         self.value_fn = value_fn
+        """Answers the service's value requests (see :meth:`AsyncTeacherClient.report_episode`)."""
         self.last: pb.RunEpisodesResponse | None = None
+        """The latest response: ``duplicate``, ``episodes``, ``curriculum_changed``."""
         self._call: Any = None
 
     async def __aenter__(self) -> AsyncEpisodeStream:
@@ -340,6 +437,7 @@ class AsyncEpisodeStream:
         self.close()
 
     def close(self) -> None:
+        """End the call (the next report opens another)."""
         if self._call is not None:
             self._call.cancel()
         self._call = None
@@ -348,13 +446,16 @@ class AsyncEpisodeStream:
         call = self._call
         try:
             await call.write(request)
-        except (grpc.RpcError, asyncio.InvalidStateError):
-            # grpc.aio reports a failed send as INTERNAL, hiding the real status (the
-            # server went away, mostly): reopen, and say so if it never comes back.
+        except asyncio.InvalidStateError:
+            pass  # the call had already ended: the read below raises its status
+        except grpc.RpcError:
+            # The message did not go out. grpc.aio then replaces the status the server
+            # may be sending with its own INTERNAL one; other codes are the real ones.
             if await call.code() == grpc.StatusCode.INTERNAL:
                 raise _StreamBroke(
                     grpc.StatusCode.UNAVAILABLE,
-                    "could not send on the episode stream (server gone, or the call refused)",
+                    "could not send on the episode stream (the server went away)",
+                    unsent=True,
                 ) from None
         try:
             response = await call.read()
@@ -370,18 +471,50 @@ class AsyncEpisodeStream:
 
     async def _open(self, first_task: bool) -> pb.RunEpisodesResponse:
         self.close()
-        self.client._connect()
-        self._call = self.client._stub.RunEpisodes(
+        opening = pb.RunEpisodesRequest(
+            open=pb.RunEpisodesRequest.Open(
+                classroom_id=self.classroom_id, student_id=self.student_id, first_task=first_task
+            )
+        )
+        self._call = self.client._teacher.RunEpisodes(
             timeout=self.stream_timeout, metadata=self.client.config.metadata
         )
-        return await self._exchange(
-            calls.open_request(self.classroom_id, self.student_id, first_task)
-        )
+        try:
+            return await self._exchange(opening)
+        except _StreamBroke as error:
+            if not error.unsent:
+                raise
+            refusal = await self._refusal()
+            if refusal is None:
+                raise
+            raise _StreamBroke(*refusal) from None
 
-    async def _with_retries(self, step: Any) -> IssuedTask:
+    async def _refusal(self) -> tuple[grpc.StatusCode, str] | None:
+        """Why the server refused the stream before its opening went out, if it did.
+
+        A server that refuses a call at once (UNAUTHENTICATED, RESOURCE_EXHAUSTED) can
+        end it before the client's first message is sent; grpc.aio then reports its own
+        INTERNAL status instead of the server's. A second call, on the same method with
+        the same token, that sends no message at all cannot lose its status that way: a
+        server that refuses the call says why, one that would take it ends it at once
+        (OK: the stream broke on the way, reopen it; None is returned then)."""
+        probe = self.client._teacher.RunEpisodes(
+            timeout=self.client.timeout, metadata=self.client.config.metadata
+        )
+        try:
+            await probe.done_writing()
+            code = await probe.code()
+            details = await probe.details()
+        finally:
+            probe.cancel()
+        return None if code == grpc.StatusCode.OK else (code, details or "")
+
+    async def _with_retries(
+        self, step: Callable[[], Awaitable[pb.RunEpisodesResponse]]
+    ) -> IssuedTask:
         async def attempt() -> IssuedTask:
-            self.last = await step()
-            return convert.task_from_proto(self.last.task)
+            self.last = response = await step()
+            return convert.task_from_proto(response.task)
 
         try:
             return await retry_async(
@@ -391,7 +524,7 @@ class AsyncEpisodeStream:
                 on_retry=lambda error, sleep_s: self.close(),
             )
         except _StreamBroke as error:
-            self.close()  # the next report reopens the stream
+            self.close()  # any failure ends the call: the next report reopens the stream
             raise error_for(error.code, error.details) from None
 
     async def first(self) -> IssuedTask:
@@ -407,8 +540,10 @@ class AsyncEpisodeStream:
         initial_observation: Any = None,
         success: bool | None = None,
     ) -> IssuedTask:
-        """Report the episode of ``task_id`` and get the next task (``steps``,
-        ``initial_observation``, ``success``: as :meth:`EpisodeStream.report`'s)."""
+        """Report the episode of ``task_id`` and get the next task. ``steps`` and
+        ``initial_observation``: for a teacher that learns from value estimates, whose
+        requests :attr:`value_fn` answers on the stream before the next task comes;
+        ``success``: as :meth:`AsyncTeacherClient.report_episode`'s."""
         result = calls.result(task_id, reward, task, steps, initial_observation, success=success)
         request = pb.RunEpisodesRequest(result=result)
 

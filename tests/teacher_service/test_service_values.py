@@ -8,12 +8,16 @@ import threading
 import time
 from pathlib import Path
 
+import grpc
 import numpy as np
 import pytest
 
+from teacher_service import convert
 from teacher_service.api import teacher_pb2 as pb
+from teacher_service.api import teacher_pb2_grpc as pb_grpc
 from teacher_service.client import TeacherClient, ValuesNeededError, calls
 from teacher_service.client.aio import AsyncTeacherClient
+from teacher_service.errors import error_for
 from teacher_service.registry.store import Store
 from teacher_service.server import create_server
 from teacher_service.teachers import make_teacher
@@ -159,11 +163,18 @@ def test_the_wire_protocol_request_ids_answers_and_duplicates() -> None:
                 initial_observation=observation_of(task.values),
             ).next
 
+        stub = pb_grpc.TeacherServiceStub(client.config.channel())
+
         def report(answer=None, steps=5, observation=None):
             obs = observation_of(task.values) if observation is None else observation
-            return client._run(
-                calls.report_episode("room", "s", task.task_id, 0.0, True, None, steps, obs, answer)
+            result = calls.result(task.task_id, 0.0, None, steps, obs, answer)
+            request = pb.ReportEpisodeRequest(
+                classroom_id="room", student_id="s", result=result, next_task=True
             )
+            try:
+                return convert.report_ack_from_proto(stub.ReportEpisode(request, timeout=10))
+            except grpc.RpcError as error:
+                raise error_for(error.code(), error.details()) from None
 
         asked = report()
         assert asked.value_request is not None and asked.next is None and not asked.duplicate
