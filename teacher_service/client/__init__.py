@@ -2,9 +2,12 @@
 
     from teacher_service.client import TeacherClient
 
-- :mod:`.sync`: :class:`TeacherClient` and its :class:`EpisodeStream` (blocking);
-- :mod:`.aio`: :class:`AsyncTeacherClient` and :class:`AsyncEpisodeStream` (asyncio);
-- :mod:`.calls`: each RPC's request and answer, written once for both;
+- :mod:`.aio`: :class:`AsyncTeacherClient` and :class:`AsyncEpisodeStream` (asyncio), the
+  one implementation: each RPC's request and answer, in the method that sends it;
+- :mod:`.sync`: :class:`TeacherClient` and its :class:`EpisodeStream` (blocking), a typed
+  facade that runs those coroutines (the same methods, parameters and docstrings);
+- :mod:`.calls`: what the client shares with its callers (an episode's result, value answers,
+  SampleTask request ids);
 - :mod:`.channel`: the channel options (message limits, keepalive, TLS, token);
 - :mod:`.retry`: the retry policy (which errors, what backoff).
 
