@@ -280,19 +280,11 @@ class _Grid:
         for index, point in enumerate(points.tolist()):
             self.insert(tuple(point), index)
 
-    def cell_of(self, point: tuple[float, ...] | list[float]) -> list[int]:
-        cell = []
-        for x, lo, m in zip(point, self.lo, self.m, strict=True):
-            f = (x - lo) * self.inv_h  # truncation = floor for f >= 0; else clamped
-            cell.append(int(f) if 0.0 <= f < m else m - 1 if f >= m else 0)
-        return cell
-
-    def key_of(self, cell: list[int]) -> int:
-        pad = self.max_ring
-        return sum((c + pad) * s for c, s in zip(cell, self.strides, strict=True))
-
     def insert(self, point: tuple[float, ...], index: int) -> None:
-        key = self.key_of(self.cell_of(point))
+        key, inv_h, pad = 0, self.inv_h, self.max_ring  # the point's cell number
+        for x, lo, m, stride in zip(point, self.lo, self.m, self.strides, strict=True):
+            f = (x - lo) * inv_h
+            key += ((int(f) if 0.0 <= f < m else m - 1 if f >= m else 0) + pad) * stride
         cell = self.cells.get(key)
         if cell is None:
             self.cells[key] = {point: index}
