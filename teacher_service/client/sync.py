@@ -39,7 +39,10 @@ from collections.abc import AsyncIterator, Callable, Coroutine, Iterator
 from pathlib import Path
 from typing import Any, Concatenate, ParamSpec, TypeVar
 
+import grpc
+
 from teacher_service.api import teacher_pb2 as pb
+from teacher_service.api import teacher_pb2_grpc as pb_grpc
 from teacher_service.client import calls
 from teacher_service.client.aio import AsyncEpisodeStream, AsyncTeacherClient
 from teacher_service.client.channel import ChannelConfig
@@ -290,13 +293,29 @@ class TeacherClient:
         loop, own, client = self._here()
         return _run_on(loop, own, work(client))
 
+    @functools.cached_property
+    def _channel(self) -> grpc.Channel:
+        """A blocking channel of the client's configuration, made on first use: raw access
+        to the service's protocol, for tests and tools that send hand-made messages (the
+        client's own calls do not use it)."""
+        return self.config.channel()
+
+    @functools.cached_property
+    def _stub(self) -> pb_grpc.TeacherServiceStub:
+        """The blocking TeacherService stub on :attr:`_channel`."""
+        return pb_grpc.TeacherServiceStub(self._channel)
+
     def close(self) -> None:
         """Close the client's channels (a later call opens another)."""
+        raw = self.__dict__.pop("_channel", None)
+        self.__dict__.pop("_stub", None)
         with self._lock:
             clients, self._clients = self._clients, {}
             if self.pid != os.getpid():
-                _left_in_parent.append(clients)  # the parent's, to leave alone
+                _left_in_parent.append((clients, raw))  # the parent's, to leave alone
                 return
+        if raw is not None:
+            raw.close()
         for loop, client in clients.items():
             _finish_on(loop, client.close())
 

@@ -12,7 +12,6 @@ from grpc_health.v1 import health_pb2, health_pb2_grpc
 from grpc_reflection.v1alpha import reflection_pb2, reflection_pb2_grpc
 
 from teacher_service.api import teacher_pb2 as pb
-from teacher_service.api import teacher_pb2_grpc as pb_grpc
 from teacher_service.client import TeacherClient
 from teacher_service.server import TeacherServer
 from teacher_service.teachers import make_teacher
@@ -89,9 +88,8 @@ def test_a_repeated_sample_task_request_gets_the_same_task(
     _, client = service
     client.add_student("room", "r", "alp-gmm", seed=3)
     request = pb.SampleTaskRequest(classroom_id="room", student_id="r", request_id="a1b2")
-    stub = pb_grpc.TeacherServiceStub(client.config.channel())
-    first = stub.SampleTask(request, timeout=10)
-    again = stub.SampleTask(request, timeout=10)
+    first = client._stub.SampleTask(request, timeout=10)
+    again = client._stub.SampleTask(request, timeout=10)
     assert again.task_id == first.task_id and list(again.values) == list(first.values)
     fresh = client.sample_task("room", "r")  # a new request id
     assert fresh.task_id != first.task_id
@@ -181,7 +179,7 @@ def test_curriculum_state_shows_the_end_of_again_r_expert_curriculum(
 def test_health_and_reflection(service: tuple[TeacherServer, TeacherClient]) -> None:
     server, client = service
     assert client.health() == "SERVING"
-    channel = client.config.channel()  # a blocking channel to the same server
+    channel = client._channel
     stub = reflection_pb2_grpc.ServerReflectionStub(channel)
     responses = stub.ServerReflectionInfo(
         iter([reflection_pb2.ServerReflectionRequest(list_services="")]), timeout=5

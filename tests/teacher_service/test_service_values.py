@@ -14,7 +14,6 @@ import pytest
 
 from teacher_service import convert
 from teacher_service.api import teacher_pb2 as pb
-from teacher_service.api import teacher_pb2_grpc as pb_grpc
 from teacher_service.client import TeacherClient, ValuesNeededError, calls
 from teacher_service.client.aio import AsyncTeacherClient
 from teacher_service.errors import error_for
@@ -163,8 +162,6 @@ def test_the_wire_protocol_request_ids_answers_and_duplicates() -> None:
                 initial_observation=observation_of(task.values),
             ).next
 
-        stub = pb_grpc.TeacherServiceStub(client.config.channel())
-
         def report(answer=None, steps=5, observation=None):
             obs = observation_of(task.values) if observation is None else observation
             result = calls.result(task.task_id, 0.0, None, steps, obs, answer)
@@ -172,9 +169,10 @@ def test_the_wire_protocol_request_ids_answers_and_duplicates() -> None:
                 classroom_id="room", student_id="s", result=result, next_task=True
             )
             try:
-                return convert.report_ack_from_proto(stub.ReportEpisode(request, timeout=10))
+                response = client._stub.ReportEpisode(request, timeout=10)
             except grpc.RpcError as error:
                 raise error_for(error.code(), error.details()) from None
+            return convert.report_ack_from_proto(response)
 
         asked = report()
         assert asked.value_request is not None and asked.next is None and not asked.duplicate
