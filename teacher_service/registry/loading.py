@@ -22,6 +22,8 @@ import logging
 from collections.abc import Callable
 from concurrent.futures import ThreadPoolExecutor
 
+import numpy as np
+
 from teacher_service.errors import DataLossError, StoreError, UnavailableError
 from teacher_service.models import (
     Assessment,
@@ -37,6 +39,7 @@ from teacher_service.registry.store import (
     ASSESSMENT_KINDS,
     ISSUE,
     REPORT,
+    REPORT_ISSUE,
     EventRow,
     Store,
     StudentRow,
@@ -104,29 +107,29 @@ def restore(
     reads_data = teacher.needs_values or teacher.reads_success
     data = store.report_data_after(row.key, after) if reads_data else {}
     for event in store.events_after(row.key, after):
-        if event.seq != student.seq + 1:
+        # A report-and-issue row stands for two events: the report's seq is one less.
+        first_seq = event.seq - 1 if event.kind == REPORT_ISSUE else event.seq
+        if first_seq != student.seq + 1:
             raise StoreError(f"event log of student {row.student_id!r} has a gap at {event.seq}")
         if event.kind == ISSUE:
-            if event.task_n != student.next_n:
-                raise _diverged(row, event.seq)
-            task = student.replay_issue(event.task_n, event.task, event.next_n)
-            # Bit for bit on the CPU that wrote the log; up to the last bits on another.
-            if not student.teacher.space.same_task_up_to_rounding(task, event.task):
-                raise _diverged(row, event.seq)
-        elif event.kind == REPORT:
+            _replay_issue(student, row, event.seq, event.task_n, event.task, event.next_n)
+        elif event.kind in (REPORT, REPORT_ISSUE):
             if event.reward is None or event.task_n not in student.outstanding:
                 raise StoreError(
                     f"event log of student {row.student_id!r} reports task "
-                    f"{event.task_n}, which is not outstanding at event {event.seq}"
+                    f"{event.task_n}, which is not outstanding at event {first_seq}"
                 )
-            logged = data.get(event.seq)
+            logged = data.get(first_seq)
             if logged is None and teacher.needs_values:
                 raise StoreError(
-                    f"report event {event.seq} of student {row.student_id!r} has no "
+                    f"report event {first_seq} of student {row.student_id!r} has no "
                     "episode data (steps, initial observation), which its teacher needs"
                 )
             episode = None if logged is None else EpisodeData(*logged)
             student.apply_report(event.task_n, event.reward, event.next_n, episode)
+            if event.kind == REPORT_ISSUE:
+                assert event.next_n is not None and event.issued is not None
+                _replay_issue(student, row, event.seq, event.next_n, event.issued, None)
         elif event.kind == ASSESS:
             student.take_assessment(_assessment(event))
     # The retry caches and the recent episodes come from the log's latest events.
@@ -150,6 +153,23 @@ def _assessment(event: EventRow) -> Assessment:
     if not 1 <= code <= len(ASSESSMENT_KINDS):
         raise StoreError(f"assessment event {event.seq} has an unknown kind {code}")
     return Assessment(ASSESSMENT_KINDS[code - 1], event.task_n, event.task)
+
+
+def _replay_issue(
+    student: Student,
+    row: StudentRow,
+    seq: int,
+    task_n: int,
+    logged: np.ndarray,
+    expired_through: int | None,
+) -> None:
+    """Re-issue logged task ``task_n`` (event ``seq``), which the teacher must draw again:
+    bit for bit on the CPU that wrote the log, up to the last bits on another."""
+    if task_n != student.next_n:
+        raise _diverged(row, seq)
+    task = student.replay_issue(task_n, logged, expired_through)
+    if not student.teacher.space.same_task_up_to_rounding(task, logged):
+        raise _diverged(row, seq)
 
 
 def _diverged(row: StudentRow, seq: int) -> StoreError:

@@ -1,6 +1,6 @@
 """Durability of the teacher service: one SQLite file, an event log and snapshots.
 
-What is stored (schema version 6):
+What is stored (schema version 7):
 
 - ``classrooms``: id and spec (JSON: names, low, high, reward_range).
 - ``students``: a never-reused integer key, ids, the teacher spec and the prior it was
@@ -8,11 +8,15 @@ What is stored (schema version 6):
 - ``events``: per student, an ordered log (``seq`` = 1, 2, ...) of *issue* events (task
   number, task values, and the client's ``request_id`` if it gave one) and *report*
   events (task number, task, return, and the number of the task issued in the same
-  step), and *assessment* events (classroom teaching: the episode count it was taken at
-  in ``task_n``, the returns in ``task``, its kind in ``next_n``). ``sample_task``
-  advances the teacher's RNG, so a restart must re-issue in order: replay calls
-  ``sample_task`` for each issue (and checks it reproduces the logged task), ``update``
-  for each report, and records each assessment (a pre-test may switch the teacher).
+  step), *report-and-issue* events (schema 7: a report and the task issued with its
+  acknowledgement in one row, which counts as the two events it stands for: its ``seq``
+  is the issue's, the report's is one less; ``task`` holds the reported task's values
+  then the issued one's), and *assessment* events (classroom teaching: the episode
+  count it was taken at in ``task_n``, the returns in ``task``, its kind in
+  ``next_n``). ``sample_task`` advances the teacher's RNG, so a restart must re-issue
+  in order: replay calls ``sample_task`` for each issue (and checks it reproduces the
+  logged task), ``update`` for each report, and records each assessment (a pre-test may
+  switch the teacher).
 - ``report_data``: for a student whose teacher learns from value estimates
   (``Teacher.needs_values``: Self-Paced), each report event's episode data: its steps,
   its initial observation, and the value estimates the student answered when that report
@@ -85,6 +89,7 @@ __all__ = [
     "ASSESSMENT_KINDS",
     "ISSUE",
     "REPORT",
+    "REPORT_ISSUE",
     "SCHEMA_VERSION",
     "SYNC_MODES",
     "DatabaseInUseError",
@@ -94,17 +99,22 @@ __all__ = [
     "StudentRow",
 ]
 
-SCHEMA_VERSION = 6
+SCHEMA_VERSION = 7
 """1: the first layout; 2: adds ``events.request_id`` and the students' ``gmm_backend``;
 3: pins on older students the teacher defaults they ran with before the reference check;
 4: adds the ``pool`` table and assessment events (a server reading version 3 would
 skip those events, so it must refuse the file); 5: adds ``pool_versions``, and
 classroom-again students refer to one instead of each storing its copy of the pool
-(a server reading version 4 could not read those references)
+(a server reading version 4 could not read those references); 6: adds
+``report_data.success``; 7: adds report-and-issue events, one row for a report and the
+task issued with it (a server reading version 6 would not know them)
 (an older file is migrated in place when opened, one version at a time)."""
 ISSUE = 0
 REPORT = 1
 ASSESS = 2
+REPORT_ISSUE = 3
+"""A report and the task issued with its acknowledgement, in one row (one event row per
+report on the hot path: half the rows the writer inserts; :meth:`Store.ops_report_and_issue`)."""
 ASSESSMENT_KINDS = ("pretest", "final")
 """An assessment event's kind is stored as its index here plus one (``next_n``)."""
 SYNC_MODES = ("normal", "full")
@@ -206,6 +216,9 @@ class EventRow:
     next_n: int | None
     """A report's: the task issued with its acknowledgement. An issue's: the newest task
     number it expired (:meth:`Store.op_issue`)."""
+    issued: np.ndarray | None = None
+    """A report-and-issue event's issued task (task number ``next_n``); ``task`` is the
+    reported one."""
 
 
 class DatabaseInUseError(StoreError, ValueError):
@@ -354,7 +367,7 @@ class Store:
             self._conn.execute(
                 "INSERT INTO meta VALUES ('schema_version', ?)", (str(SCHEMA_VERSION),)
             )
-        elif int(row[0]) in (1, 2, 3, 4, 5):
+        elif int(row[0]) in (1, 2, 3, 4, 5, 6):
             if int(row[0]) == 1:
                 self._migrate_from_1()
             if int(row[0]) <= 2:
@@ -362,7 +375,9 @@ class Store:
             # 3 -> 4: the pool table was created above; nothing older refers to it.
             if int(row[0]) == 4:
                 self._migrate_from_4()
-            self._migrate_from_5()
+            if int(row[0]) <= 5:
+                self._migrate_from_5()
+            self._migrate_from_6()
             self._conn.execute(
                 f"UPDATE meta SET value = '{SCHEMA_VERSION}' WHERE key = 'schema_version'"
             )
@@ -458,6 +473,14 @@ class Store:
             columns = {row[1] for row in conn.execute("PRAGMA table_info(report_data)")}
             if "success" not in columns:
                 conn.execute("ALTER TABLE report_data ADD COLUMN success INTEGER")
+
+    def _migrate_from_6(self) -> None:
+        """Schema 6 -> 7: report-and-issue events (:data:`REPORT_ISSUE`). The rows stored
+        so far stay as they are (this server reads both forms); the version changes so
+        that a server reading version 6, which would not know the new rows, refuses the
+        file."""
+        with self._migration(7):
+            pass
 
     # -- writing -------------------------------------------------------------------
 
@@ -643,6 +666,21 @@ class Store:
         return (_INSERT_EVENT, (key, seq, REPORT, task_n, blob, reward, next_n, None))
 
     @staticmethod
+    def ops_report_and_issue(report: Op, issue: Op) -> list[Op]:
+        """The events of a report (:meth:`op_report`) and of the task issued with its
+        acknowledgement (:meth:`op_issue`, the next event), as one report-and-issue row
+        where the issue has nothing of its own to say (no request id, nothing expired:
+        a stream's next task), else as the two rows."""
+        key, seq, _, task_n, task, reward, next_n, _ = report[1]
+        issue_key, issue_seq, _, issued_n, issued, _, expired_through, request_id = issue[1]
+        if (issue_key, issue_seq, issued_n) != (key, seq + 1, next_n):
+            raise ValueError("a report-and-issue row joins a report and the issue it answered")
+        if expired_through is not None or request_id is not None:
+            return [report, issue]
+        row = (key, issue_seq, REPORT_ISSUE, task_n, task + issued, reward, next_n, None)
+        return [(_INSERT_EVENT, row)]
+
+    @staticmethod
     def op_report_data(
         key: int,
         seq: int,
@@ -756,8 +794,8 @@ class Store:
         """The ``limit`` latest report events of a student, oldest first."""
         rows = self._read_conn.execute(
             "SELECT seq, kind, task_n, task, reward, next_n FROM events "
-            "WHERE student_key = ? AND kind = ? ORDER BY seq DESC LIMIT ?",
-            (key, REPORT, limit),
+            "WHERE student_key = ? AND kind IN (?, ?) ORDER BY seq DESC LIMIT ?",
+            (key, REPORT, REPORT_ISSUE, limit),
         ).fetchall()
         return [_event(row) for row in reversed(rows)]
 
@@ -916,13 +954,18 @@ def _student_row(
 
 def _event(row: tuple[Any, ...]) -> EventRow:
     seq, kind, task_n, task, reward, next_n = row
+    values = np.frombuffer(task, dtype=np.float64).copy()
+    issued = None
+    if int(kind) == REPORT_ISSUE:  # the reported task's values, then the issued one's
+        values, issued = np.split(values, 2)
     return EventRow(
         int(seq),
         int(kind),
         int(task_n),
-        np.frombuffer(task, dtype=np.float64).copy(),
+        values,
         None if reward is None else float(reward),
         None if next_n is None else int(next_n),
+        issued,
     )
 
 

@@ -14,7 +14,7 @@ import pytest
 from teacher_service.errors import AlreadyExistsError, DataLossError, NotFoundError, StoreError
 from teacher_service.models import ClassroomSpec, TeacherSpec
 from teacher_service.registry import BlockingRegistry, Limits
-from teacher_service.registry.store import SCHEMA_VERSION, Store
+from teacher_service.registry.store import ISSUE, REPORT, REPORT_ISSUE, SCHEMA_VERSION, Store
 from teacher_service.teachers.base import EpisodeData
 from tests.teacher_service.conftest import same_state
 
@@ -634,3 +634,82 @@ def test_a_schema_5_database_gains_the_success_column_and_continues(tmp_path: Pa
     assert same_state(restarted.curriculum("room", "s").state, live.state)
     assert restarted.get_student("room", "s").episodes == 24
     restarted.close()
+
+
+def _as_two_rows(conn: sqlite3.Connection) -> int:
+    """Rewrite every report-and-issue row as the report row and the issue row that a
+    schema-6 server wrote for it; how many it rewrote."""
+    rows = conn.execute(
+        "SELECT student_key, seq, task_n, task, reward, next_n FROM events WHERE kind = ?",
+        (REPORT_ISSUE,),
+    ).fetchall()
+    for key, seq, task_n, blob, reward, next_n in rows:
+        half = len(blob) // 2
+        conn.execute("DELETE FROM events WHERE student_key = ? AND seq = ?", (key, seq))
+        conn.execute(
+            "INSERT INTO events VALUES (?, ?, ?, ?, ?, ?, ?, NULL)",
+            (key, seq - 1, REPORT, task_n, blob[:half], reward, next_n),
+        )
+        conn.execute(
+            "INSERT INTO events VALUES (?, ?, ?, ?, ?, NULL, NULL, NULL)",
+            (key, seq, ISSUE, next_n, blob[half:]),
+        )
+    return len(rows)
+
+
+def test_a_report_and_its_next_task_are_one_event_row(tmp_path: Path) -> None:
+    """Schema 7: a report answered with the next task writes one row, not two; one that
+    is not (or whose issue expires tasks or carries a request id) keeps its own rows."""
+    db = str(tmp_path / "rows.db")
+    registry = BlockingRegistry(Store(db), Limits(snapshot_every=10_000))
+    registry.create_classroom(SPEC)
+    registry.add_student("room", "s", TeacherSpec("alp-gmm", 1, FAST_ALP_GMM))
+    task = registry.sample_task("room", "s", request_id="r1")
+    for _ in range(50):
+        ack = registry.report_episode("room", "s", task.task_id, reward_of(task.values), None, True)
+        assert ack.next is not None
+        task = ack.next
+    registry.report_episode("room", "s", task.task_id, 0.5)  # no next task: a report row
+    registry.close()
+    with sqlite3.connect(db) as conn:
+        kinds = [k for (k,) in conn.execute("SELECT kind FROM events ORDER BY seq")]
+        (last_seq,) = conn.execute("SELECT MAX(seq) FROM events").fetchone()
+    assert kinds == [ISSUE] + [REPORT_ISSUE] * 50 + [REPORT]
+    assert last_seq == 1 + 2 * 50 + 1  # each row still counts the events it stands for
+
+
+def test_a_schema_6_database_with_two_rows_per_report_continues_exactly(
+    tmp_path: Path, prior: dict
+) -> None:
+    """6 -> 7: a store whose reports and next tasks are separate rows (every store before
+    schema 7) is read as it is, continues exactly as if never stopped, and writes one row
+    per report from then on."""
+    db = str(tmp_path / "v6.db")
+    reference = BlockingRegistry(Store(":memory:"))
+    populate(reference, prior)
+    expected: list[Any] = []
+    script(reference, range(30), expected)
+
+    live = BlockingRegistry(Store(db), Limits(snapshot_every=1_000))
+    populate(live, prior)
+    got: list[Any] = []
+    script(live, range(14), got)
+    live.close()
+    with sqlite3.connect(db) as conn:  # as a schema-6 server left it
+        assert _as_two_rows(conn) == 14 * len(STUDENTS)
+        conn.execute("UPDATE meta SET value = '6' WHERE key = 'schema_version'")
+    migrated = BlockingRegistry(Store(db), Limits(snapshot_every=1_000))
+    script(migrated, range(14, 30), got)
+    migrated.close()
+    assert got == expected
+    with sqlite3.connect(db) as conn:
+        version = conn.execute("SELECT value FROM meta WHERE key='schema_version'").fetchone()
+        merged = conn.execute("SELECT COUNT(*) FROM events WHERE kind = ?", (REPORT_ISSUE,))
+        assert merged.fetchone() == (16 * len(STUDENTS),)
+    assert version == (str(SCHEMA_VERSION),)
+    restarted = BlockingRegistry(Store(db))
+    for live_view, reference_view in zip(curricula(restarted), curricula(reference), strict=True):
+        assert same_state(live_view[0], reference_view[0])
+        assert live_view[1:] == reference_view[1:]
+    restarted.close()
+    reference.close()
