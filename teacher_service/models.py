@@ -6,12 +6,14 @@ maps them to and from the proto messages of ``proto/classroom/v1/teacher.proto``
 
 from __future__ import annotations
 
+from collections.abc import Sequence
 from dataclasses import dataclass, field
 from typing import Any
 
 import numpy as np
 
 from teacher_service.teachers import CurriculumState
+from teacher_service.teachers.base import EpisodeData
 from teacher_service.teachers.task_space import PAPER_REWARD_RANGE
 
 __all__ = [
@@ -25,6 +27,7 @@ __all__ = [
     "ClassroomInfo",
     "ClassroomSpec",
     "CurriculumView",
+    "EpisodeReport",
     "IssuedTask",
     "Neighbour",
     "PoolMember",
@@ -116,6 +119,20 @@ class ReportAck:
     """Set when the report was *not* applied: it needs the student's values of these
     observations first (send the report again with them; the other fields are then
     the student's unchanged state, no task)."""
+
+
+@dataclass(frozen=True)
+class EpisodeReport:
+    """One episode as a client reports it (proto ``EpisodeResult``): the task id it ran,
+    its raw return, optionally the task's values (a guard against mixed-up ids), and
+    what a teacher that reads more takes from it (``episode``: steps, initial observation,
+    success; ``answer``: the values it asked for)."""
+
+    task_id: str
+    reward: float
+    task: Sequence[float] | None = None
+    episode: EpisodeData | None = None
+    answer: ValueAnswer | None = None
 
 
 @dataclass(frozen=True, eq=False)

@@ -1399,7 +1399,8 @@ Global___ReportEpisodeResponse: _TypeAlias = ReportEpisodeResponse  # noqa: Y015
 @_typing.final
 class RunEpisodesRequest(_message.Message):
     """Episode stream: the first message opens the stream for one student, every later message
-    reports an episode. Each request gets exactly one response.
+    reports an episode (result), or several (results). Each request gets exactly one
+    response.
     """
 
     DESCRIPTOR: _descriptor.Descriptor
@@ -1432,25 +1433,84 @@ class RunEpisodesRequest(_message.Message):
 
     OPEN_FIELD_NUMBER: _builtins.int
     RESULT_FIELD_NUMBER: _builtins.int
+    RESULTS_FIELD_NUMBER: _builtins.int
     @_builtins.property
     def open(self) -> Global___RunEpisodesRequest.Open: ...
     @_builtins.property
     def result(self) -> Global___EpisodeResult: ...
+    @_builtins.property
+    def results(self) -> Global___EpisodeResults:
+        """Several episodes of the student at once, where the worker has them together (the
+        copies of a vector environment that ended in the same step). Applied in their
+        order, exactly as the same results sent one message each, and acknowledged
+        together once all of them are durable: one response, whose `answers` holds one
+        next task per result. 1 to 1,024 results.
+        """
+
     def __init__(
         self,
         *,
         open: Global___RunEpisodesRequest.Open | None = ...,
         result: Global___EpisodeResult | None = ...,
+        results: Global___EpisodeResults | None = ...,
     ) -> None: ...
-    _HasFieldArgType: _TypeAlias = _typing.Literal["kind", b"kind", "open", b"open", "result", b"result"]  # noqa: Y015
+    _HasFieldArgType: _TypeAlias = _typing.Literal["kind", b"kind", "open", b"open", "result", b"result", "results", b"results"]  # noqa: Y015
     def HasField(self, field_name: _HasFieldArgType) -> _builtins.bool: ...
-    _ClearFieldArgType: _TypeAlias = _typing.Literal["kind", b"kind", "open", b"open", "result", b"result"]  # noqa: Y015
+    _ClearFieldArgType: _TypeAlias = _typing.Literal["kind", b"kind", "open", b"open", "result", b"result", "results", b"results"]  # noqa: Y015
     def ClearField(self, field_name: _ClearFieldArgType) -> None: ...
-    _WhichOneofReturnType_kind: _TypeAlias = _typing.Literal["open", "result"]  # noqa: Y015
+    _WhichOneofReturnType_kind: _TypeAlias = _typing.Literal["open", "result", "results"]  # noqa: Y015
     _WhichOneofArgType_kind: _TypeAlias = _typing.Literal["kind", b"kind"]  # noqa: Y015
     def WhichOneof(self, oneof_group: _WhichOneofArgType_kind) -> _WhichOneofReturnType_kind | None: ...
 
 Global___RunEpisodesRequest: _TypeAlias = RunEpisodesRequest  # noqa: Y015
+
+@_typing.final
+class EpisodeResults(_message.Message):
+    DESCRIPTOR: _descriptor.Descriptor
+
+    RESULTS_FIELD_NUMBER: _builtins.int
+    @_builtins.property
+    def results(self) -> _containers.RepeatedCompositeFieldContainer[Global___EpisodeResult]: ...
+    def __init__(
+        self,
+        *,
+        results: _abc.Iterable[Global___EpisodeResult] | None = ...,
+    ) -> None: ...
+    _HasFieldArgType: _TypeAlias = _Never  # noqa: Y015
+    def HasField(self, field_name: _HasFieldArgType) -> _builtins.bool: ...
+    _ClearFieldArgType: _TypeAlias = _typing.Literal["results", b"results"]  # noqa: Y015
+    def ClearField(self, field_name: _ClearFieldArgType) -> None: ...
+    def WhichOneof(self, oneof_group: _Never) -> None: ...
+
+Global___EpisodeResults: _TypeAlias = EpisodeResults  # noqa: Y015
+
+@_typing.final
+class EpisodeAnswer(_message.Message):
+    """The answer to one result of an EpisodeResults message."""
+
+    DESCRIPTOR: _descriptor.Descriptor
+
+    TASK_FIELD_NUMBER: _builtins.int
+    DUPLICATE_FIELD_NUMBER: _builtins.int
+    duplicate: _builtins.bool
+    """True when this task_id had been reported before: acknowledged, not applied again."""
+    @_builtins.property
+    def task(self) -> Global___Task:
+        """The next task to run in its place."""
+
+    def __init__(
+        self,
+        *,
+        task: Global___Task | None = ...,
+        duplicate: _builtins.bool = ...,
+    ) -> None: ...
+    _HasFieldArgType: _TypeAlias = _typing.Literal["task", b"task"]  # noqa: Y015
+    def HasField(self, field_name: _HasFieldArgType) -> _builtins.bool: ...
+    _ClearFieldArgType: _TypeAlias = _typing.Literal["duplicate", b"duplicate", "task", b"task"]  # noqa: Y015
+    def ClearField(self, field_name: _ClearFieldArgType) -> None: ...
+    def WhichOneof(self, oneof_group: _Never) -> None: ...
+
+Global___EpisodeAnswer: _TypeAlias = EpisodeAnswer  # noqa: Y015
 
 @_typing.final
 class RunEpisodesResponse(_message.Message):
@@ -1461,6 +1521,7 @@ class RunEpisodesResponse(_message.Message):
     EPISODES_FIELD_NUMBER: _builtins.int
     CURRICULUM_CHANGED_FIELD_NUMBER: _builtins.int
     VALUE_REQUEST_FIELD_NUMBER: _builtins.int
+    ANSWERS_FIELD_NUMBER: _builtins.int
     duplicate: _builtins.bool
     """For responses to a result: the acknowledgement of that report."""
     episodes: _builtins.int
@@ -1476,6 +1537,16 @@ class RunEpisodesResponse(_message.Message):
         result with them.
         """
 
+    @_builtins.property
+    def answers(self) -> _containers.RepeatedCompositeFieldContainer[Global___EpisodeAnswer]:
+        """For an EpisodeResults message: one answer per result applied, in their order (task
+        above is then unset); episodes is the count after the last of them, and
+        curriculum_changed is true when any of them changed the curriculum. When one of the
+        results needs the student's value estimates, the results before it are applied and
+        answered here, value_request is set for it, and the stream's next message is an
+        EpisodeResults of the rest: that result first, with its values.
+        """
+
     def __init__(
         self,
         *,
@@ -1484,10 +1555,11 @@ class RunEpisodesResponse(_message.Message):
         episodes: _builtins.int = ...,
         curriculum_changed: _builtins.bool = ...,
         value_request: Global___ValueRequest | None = ...,
+        answers: _abc.Iterable[Global___EpisodeAnswer] | None = ...,
     ) -> None: ...
     _HasFieldArgType: _TypeAlias = _typing.Literal["task", b"task", "value_request", b"value_request"]  # noqa: Y015
     def HasField(self, field_name: _HasFieldArgType) -> _builtins.bool: ...
-    _ClearFieldArgType: _TypeAlias = _typing.Literal["curriculum_changed", b"curriculum_changed", "duplicate", b"duplicate", "episodes", b"episodes", "task", b"task", "value_request", b"value_request"]  # noqa: Y015
+    _ClearFieldArgType: _TypeAlias = _typing.Literal["answers", b"answers", "curriculum_changed", b"curriculum_changed", "duplicate", b"duplicate", "episodes", b"episodes", "task", b"task", "value_request", b"value_request"]  # noqa: Y015
     def ClearField(self, field_name: _ClearFieldArgType) -> None: ...
     def WhichOneof(self, oneof_group: _Never) -> None: ...
 

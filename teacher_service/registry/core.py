@@ -36,6 +36,7 @@ from teacher_service.models import (
     ClassroomInfo,
     ClassroomSpec,
     CurriculumView,
+    EpisodeReport,
     IssuedTask,
     PoolMember,
     ReportAck,
@@ -458,6 +459,21 @@ class Registry:
         return await self.episodes.report_episode(
             student, task_id, reward, task, next_task, episode, answer
         )
+
+    async def report_episodes(
+        self,
+        classroom_id: str,
+        student_id: str,
+        reports: Sequence[EpisodeReport],
+        next_task: bool = False,
+    ) -> list[ReportAck]:
+        """Apply several episodes of one student in their order, in one durable write
+        (see :meth:`Episodes.report_episodes`): one ack per report applied."""
+        self.durability.check_usable()
+        student = self._loaded(classroom_id, student_id) or await self.student(
+            classroom_id, student_id
+        )
+        return await self.episodes.report_episodes(student, reports, next_task)
 
     def check_student(self, classroom_id: str, student_id: str) -> None:
         """Raise as a request for this student would if it does not exist (or the

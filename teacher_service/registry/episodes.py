@@ -18,7 +18,13 @@ from typing import Any, TypeVar
 import numpy as np
 
 from teacher_service.errors import FailedPreconditionError, NotFoundError, UnavailableError
-from teacher_service.models import IssuedTask, ReportAck, ValueAnswer, ValueRequest
+from teacher_service.models import (
+    EpisodeReport,
+    IssuedTask,
+    ReportAck,
+    ValueAnswer,
+    ValueRequest,
+)
 from teacher_service.registry.durability import Durability, to_the_end
 from teacher_service.registry.limits import Limits
 from teacher_service.registry.store import Op, Store
@@ -88,49 +94,100 @@ class Episodes:
         the matching ``answer`` is applied with those values, logged with the report
         (see the proto's ValueRequest).
         """
+        report = EpisodeReport(task_id, reward, task, episode, answer)
+        (ack,) = await self.report_episodes(student, [report], next_task)
+        return ack
+
+    async def report_episodes(
+        self, student: Student, reports: Sequence[EpisodeReport], next_task: bool = False
+    ) -> list[ReportAck]:
+        """Apply several episodes of one student in their order, exactly as one
+        :meth:`report_episode` each, in one turn and one durable write: the acks, one per
+        report applied (or acknowledged as a duplicate).
+
+        A report that needs value estimates first ends the list: its ack carries the
+        :class:`ValueRequest`, and the reports after it are not looked at (send them again,
+        it first with its answer). Ids and rewards are checked before anything is applied;
+        a report refused later (a task never issued, or expired) raises once the reports
+        before it are durable, which are applied.
+        """
         key, classroom_id = student.key, student.classroom.classroom_id
-        n = task_number(task_id, key, student.student_id, classroom_id)
-        reward = check_reward(reward, task_id)
+        checked = [
+            (
+                task_number(r.task_id, key, student.student_id, classroom_id),
+                check_reward(r.reward, r.task_id),
+            )
+            for r in reports
+        ]
+        acks: list[ReportAck] = []
+        ops: list[Op] = []
+        refused: Exception | None = None
         async with student.turn:
             self.check_alive(student)
-            if n not in student.outstanding:
-                if n >= student.next_n:
-                    raise NotFoundError(
-                        f"task {task_id} was never issued to student {student.student_id!r}"
-                    )
-                if n in student.expired:
-                    raise FailedPreconditionError(
-                        f"task {task_id} expired unreported: student "
-                        f"{student.student_id!r} reached its limit of "
-                        f"{student.max_outstanding} outstanding tasks, and the "
-                        "oldest expires when another is issued; sample a new task"
-                    )
-                # A retry of a report already applied: acknowledge it once the original
-                # is durable, with the task issued in the same step if still outstanding.
-                answered = student.answers.get(n)
-                nxt = None
-                if next_task and answered is not None and answered in student.outstanding:
-                    values = student.outstanding[answered].copy()
-                    nxt = IssuedTask(student.task_id_of(answered), values)
-                ack = ReportAck(True, student.teacher.episodes, False, nxt)
-                write = student.last_write
-            else:
-                if task is not None:
-                    issued = student.outstanding[n]
-                    check_same_task(student.teacher.space, task_id, issued, task)
-                data = None
-                if student.teacher.needs_values:
-                    data, wanted = self._values(student, task_id, episode, answer)
-                    if wanted is not None:  # nothing applied, nothing to wait for
-                        return ReportAck(False, student.teacher.episodes, False, None, wanted)
-                elif student.teacher.reads_success and episode is not None:
-                    # Only the trainer's success matters to it (logged with the report).
-                    if episode.success is not None:
-                        data = EpisodeData(success=episode.success)
-                ack, ops = await self._apply(student, n, reward, next_task, data)
-                write = self._queue(student, ops)
+            try:
+                for report, (n, reward) in zip(reports, checked, strict=True):
+                    ack = await self._report(student, report, n, reward, next_task, ops)
+                    acks.append(ack)
+                    if ack.value_request is not None:
+                        break
+            except Exception as error:
+                refused = error
+            finally:
+                # What was applied is logged, even when a later report is refused.
+                write = self._queue(student, ops) if ops else student.last_write
         if write is not None:
             await self.durability.committed(write)
+        if refused is not None:
+            raise refused
+        return acks
+
+    async def _report(
+        self,
+        student: Student,
+        report: EpisodeReport,
+        n: int,
+        reward: float,
+        next_task: bool,
+        ops: list[Op],
+    ) -> ReportAck:
+        """(Turn held.) Apply one checked report, adding the events to log to ``ops``."""
+        task_id = report.task_id
+        if n not in student.outstanding:
+            if n >= student.next_n:
+                raise NotFoundError(
+                    f"task {task_id} was never issued to student {student.student_id!r}"
+                )
+            if n in student.expired:
+                raise FailedPreconditionError(
+                    f"task {task_id} expired unreported: student "
+                    f"{student.student_id!r} reached its limit of "
+                    f"{student.max_outstanding} outstanding tasks, and the "
+                    "oldest expires when another is issued; sample a new task"
+                )
+            # A retry of a report already applied: acknowledged once the original is
+            # durable (the caller waits for the latest write, which comes after it), with
+            # the task issued in the same step if still outstanding.
+            answered = student.answers.get(n)
+            nxt = None
+            if next_task and answered is not None and answered in student.outstanding:
+                values = student.outstanding[answered].copy()
+                nxt = IssuedTask(student.task_id_of(answered), values)
+            return ReportAck(True, student.teacher.episodes, False, nxt)
+        if report.task is not None:
+            issued = student.outstanding[n]
+            check_same_task(student.teacher.space, task_id, issued, report.task)
+        data = None
+        episode = report.episode
+        if student.teacher.needs_values:
+            data, wanted = self._values(student, task_id, episode, report.answer)
+            if wanted is not None:  # nothing applied, nothing to wait for
+                return ReportAck(False, student.teacher.episodes, False, None, wanted)
+        elif student.teacher.reads_success and episode is not None:
+            # Only the trainer's success matters to it (logged with the report).
+            if episode.success is not None:
+                data = EpisodeData(success=episode.success)
+        ack, applied = await self._apply(student, n, reward, next_task, data)
+        ops.extend(applied)
         return ack
 
     def _values(
@@ -176,7 +233,9 @@ class Episodes:
         nxt = None
         if answer is not None:
             nxt, issue_op = await self._issue(student)
-            ops.append(issue_op)
+            # One event row for the report and its next task (the episode data's row,
+            # keyed by the report's seq, may sit between them: rows are keyed, not ordered).
+            ops[0:1] = Store.ops_report_and_issue(op, issue_op)
             student.answers.remember(n, answer)
         snapshot_now = changed and student.teacher.snapshot_on_change
         if snapshot_now or student.since_snapshot >= self.limits.snapshot_every:

@@ -27,6 +27,7 @@ from typing import Any, TypeVar
 from teacher_service import convert
 from teacher_service.api import teacher_pb2 as pb
 from teacher_service.errors import DeadlineExceededError, ResourceExhaustedError, UnavailableError
+from teacher_service.models import EpisodeReport, ReportAck
 from teacher_service.registry import Registry
 
 __all__ = ["DEFAULT_MAX_STREAMS", "DEFAULT_OPEN_TIMEOUT_S", "TeacherServicer"]
@@ -42,6 +43,9 @@ DEFAULT_DRAIN_S = 1.0
 end in answer to it (see :meth:`TeacherServicer._idle`); at most the grace period."""
 
 SHUTTING_DOWN = "the teacher service is shutting down"
+
+MAX_RESULTS_PER_MESSAGE = 1024
+"""Results one EpisodeResults message may hold (a vector environment's copies)."""
 
 _POOL_PAGE_HEADROOM_BYTES = 1024
 """What a Pool page leaves of the message limit for its other fields (ids, next_start)."""
@@ -102,17 +106,20 @@ class TeacherServicer:
         if failed is not None:
             raise UnavailableError(f"the teacher service lost its store: {failed}")
 
-    def _reported_task(self, result: pb.EpisodeResult) -> list[float] | None:
-        """The task values a report repeats (None: none), refused before they are
-        converted when there are more than a task space has (each became a Python float:
-        110 MB for a 15 MB report)."""
+    def _report(self, result: pb.EpisodeResult) -> EpisodeReport:
+        """A result as the registry takes it. The task values a report repeats are
+        refused before they are converted when there are more than a task space has
+        (each became a Python float: 110 MB for a 15 MB report)."""
         count, most = len(result.task), self.registry.limits.max_dimensions
         if count > most:
             raise ValueError(
                 f"a reported task has at most {most} values (the server's max_dimensions), "
                 f"got {count:,}"
             )
-        return list(result.task) or None
+        episode, answer = convert.episode_from_proto(result)
+        return EpisodeReport(
+            result.task_id, result.reward, list(result.task) or None, episode, answer
+        )
 
     def _stream_slot(self, method: str, context: Any) -> _StreamSlot:
         """A slot for a new stream, or RESOURCE_EXHAUSTED when all of them are taken."""
@@ -271,15 +278,9 @@ class TeacherServicer:
     ) -> pb.ReportEpisodeResponse:
         if not request.HasField("result"):
             raise ValueError("ReportEpisode needs a result (task_id and reward)")
-        result = request.result
-        ack = await self.registry.report_episode(
-            request.classroom_id,
-            request.student_id,
-            result.task_id,
-            result.reward,
-            self._reported_task(result),
-            request.next_task,
-            *convert.episode_from_proto(result),
+        report = self._report(request.result)
+        (ack,) = await self.registry.report_episodes(
+            request.classroom_id, request.student_id, [report], request.next_task
         )
         if ack.value_request is not None:  # not applied: the values first (ValueRequest)
             value_request = convert.value_request_to_proto(ack.value_request)
@@ -318,32 +319,55 @@ class TeacherServicer:
             else:
                 yield pb.RunEpisodesResponse()
             while (request := await self._idle(lambda: anext(requests, None))) is not None:
-                if request.WhichOneof("kind") != "result":
+                kind = request.WhichOneof("kind")
+                if kind == "result":
+                    reports = [self._report(request.result)]
+                elif kind == "results":
+                    reports = self._reports(request.results)
+                else:
                     raise ValueError("RunEpisodes takes one 'open' message, then only results")
-                result = request.result
-                ack = await registry.report_episode(
-                    classroom_id,
-                    student_id,
-                    result.task_id,
-                    result.reward,
-                    self._reported_task(result),
-                    True,
-                    *convert.episode_from_proto(result),
-                )
-                if ack.value_request is not None:  # the next message: this result, valued
-                    value_request = convert.value_request_to_proto(ack.value_request)
-                    yield pb.RunEpisodesResponse(value_request=value_request)
-                    continue
-                # A duplicate whose answer is no longer outstanding still gets a task to run.
-                nxt = ack.next or await registry.sample_task(classroom_id, student_id)
-                yield pb.RunEpisodesResponse(
-                    task=convert.task_to_proto(nxt),
-                    duplicate=ack.duplicate,
-                    episodes=ack.episodes,
-                    curriculum_changed=ack.curriculum_changed,
-                )
+                acks = await registry.report_episodes(classroom_id, student_id, reports, True)
+                yield await self._answer(classroom_id, student_id, acks, kind == "results")
         finally:
             slot.release()
+
+    def _reports(self, message: pb.EpisodeResults) -> list[EpisodeReport]:
+        count = len(message.results)
+        if not 1 <= count <= MAX_RESULTS_PER_MESSAGE:
+            raise ValueError(
+                f"an EpisodeResults message holds 1 to {MAX_RESULTS_PER_MESSAGE:,} results, "
+                f"got {count:,}"
+            )
+        return [self._report(result) for result in message.results]
+
+    async def _answer(
+        self, classroom_id: str, student_id: str, acks: list[ReportAck], several: bool
+    ) -> pb.RunEpisodesResponse:
+        """The stream's response to the acks of one message: the next task of each report
+        applied (a duplicate whose answer is no longer outstanding still gets a task to
+        run), or the value request of the report that needs values first."""
+        last = acks[-1]
+        wanted = last.value_request
+        applied = acks[:-1] if wanted is not None else acks
+        response = pb.RunEpisodesResponse()
+        if wanted is not None:
+            response.value_request.CopyFrom(convert.value_request_to_proto(wanted))
+            if not several:  # the one result needs its values first: nothing else
+                return response
+        tasks = []
+        for ack in applied:
+            nxt = ack.next or await self.registry.sample_task(classroom_id, student_id)
+            tasks.append(convert.task_to_proto(nxt))
+        if applied:
+            response.episodes = applied[-1].episodes
+            response.curriculum_changed = any(ack.curriculum_changed for ack in applied)
+        if several:
+            for task, ack in zip(tasks, applied, strict=True):
+                response.answers.add(task=task, duplicate=ack.duplicate)
+        else:
+            response.task.CopyFrom(tasks[0])
+            response.duplicate = last.duplicate
+        return response
 
     async def _idle(
         self,

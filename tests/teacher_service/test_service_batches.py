@@ -1,0 +1,234 @@
+"""Several results per RunEpisodes message (EpisodeResults), through a real server and the
+raw generated stub, as a client written from the .proto alone would send them.
+
+A batch must be applied exactly as the same results sent one message each: same tasks,
+same curriculum, same durable log; a retried batch is acknowledged, not applied again; a
+refused result leaves the ones before it applied and durable; a result that needs value
+estimates ends the batch's answers with its value request.
+"""
+
+from __future__ import annotations
+
+import queue
+import sqlite3
+from collections.abc import Iterator
+from pathlib import Path
+from typing import Any
+
+import grpc
+import numpy as np
+import pytest
+
+from teacher_service.api import teacher_pb2 as pb
+from teacher_service.api import teacher_pb2_grpc as pb_grpc
+from teacher_service.server.servicer import MAX_RESULTS_PER_MESSAGE
+from teacher_service.testing import running_service
+from tests.teacher_service.conftest import same_state
+
+ROOM = "room"
+FAST_ALP_GMM = {"fit_rate": 20, "max_components": 3, "em_max_iter": 20}
+SP = {"sp_update_frequency": 10, "sp_update_offset": 20, "initial_mean": [0.5, 0.5]}
+COPIES = 4
+"""Tasks a worker holds at once (a vector environment's copies)."""
+
+
+def reward_of(values: Any) -> float:
+    task = np.asarray(values)
+    return float(np.exp(-((task[0] - 1.0) ** 2) - 0.3 * (task[1] - 3.0) ** 2))
+
+
+def observation_of(values: Any) -> list[float]:
+    task = np.asarray(values)
+    return [task[0], task[1], task[0] * task[1], 1.0]
+
+
+def value_of(observations: np.ndarray) -> np.ndarray:
+    return np.exp(-np.sum((observations[:, :2] - [1.0, 1.0]) ** 2, axis=1))
+
+
+class RawStream:
+    """A RunEpisodes call on the generated stub, one request and one response at a time."""
+
+    def __init__(self, stub: Any, student: str) -> None:
+        self._requests: queue.SimpleQueue[Any] = queue.SimpleQueue()
+        self._responses = stub.RunEpisodes(iter(self._requests.get, None), timeout=60)
+        opening = pb.RunEpisodesRequest.Open(classroom_id=ROOM, student_id=student, first_task=True)
+        self.first = self.send(pb.RunEpisodesRequest(open=opening))
+
+    def send(self, request: pb.RunEpisodesRequest) -> pb.RunEpisodesResponse:
+        self._requests.put(request)
+        return next(self._responses)
+
+    def close(self) -> None:
+        self._requests.put(None)
+        self._responses.cancel()
+
+
+def result_of(task: pb.Task, sp: bool = False) -> pb.EpisodeResult:
+    result = pb.EpisodeResult(task_id=task.task_id, reward=reward_of(task.values))
+    if sp:
+        result.reward = 0.0
+        result.steps = 1 + int(task.values[0] * 2) % 5
+        result.initial_observation.extend(observation_of(task.values))
+    return result
+
+
+def with_values(result: pb.EpisodeResult, wanted: pb.ValueRequest) -> pb.EpisodeResult:
+    rows = np.array(wanted.observations).reshape(wanted.count, wanted.observation_size)
+    valued = pb.EpisodeResult()
+    valued.CopyFrom(result)
+    valued.values.request_id = wanted.request_id
+    valued.values.values.extend(value_of(rows).tolist())
+    return valued
+
+
+def send_one_by_one(stream: RawStream, results: list[pb.EpisodeResult]) -> list[pb.Task]:
+    """Each result its own message (answering value requests): the next tasks."""
+    tasks = []
+    for result in results:
+        response = stream.send(pb.RunEpisodesRequest(result=result))
+        if response.HasField("value_request"):
+            valued = with_values(result, response.value_request)
+            response = stream.send(pb.RunEpisodesRequest(result=valued))
+        assert not response.HasField("value_request")
+        tasks.append(response.task)
+    return tasks
+
+
+def send_as_batch(stream: RawStream, results: list[pb.EpisodeResult]) -> list[pb.Task]:
+    """The results as EpisodeResults messages (the rest sent again after a value request,
+    the first of it with its values): the next tasks."""
+    tasks: list[pb.Task] = []
+    pending = list(results)
+    while pending:
+        response = stream.send(pb.RunEpisodesRequest(results=pb.EpisodeResults(results=pending)))
+        assert not response.HasField("task")
+        tasks.extend(answer.task for answer in response.answers)
+        pending = pending[len(response.answers) :]
+        if response.HasField("value_request"):
+            pending[0] = with_values(pending[0], response.value_request)
+        else:
+            assert not pending
+    return tasks
+
+
+@pytest.fixture
+def served(tmp_path: Path) -> Iterator[tuple[Any, Any, Path]]:
+    db = tmp_path / "batches.db"
+    with running_service(str(db)) as (_server, client):
+        channel = grpc.insecure_channel(client.address)
+        stub = pb_grpc.TeacherServiceStub(channel)
+        stub.CreateClassroom(
+            pb.CreateClassroomRequest(
+                classroom_id=ROOM,
+                task_space=pb.TaskSpace(names=["h", "s"], low=[0, 0], high=[3, 6]),
+                reward_range=pb.RewardRange(low=0.0, high=1.0),
+            ),
+            timeout=10,
+        )
+        yield stub, client, db
+        channel.close()
+
+
+def add_student(client: Any, student: str, algorithm: str, hyperparameters: dict) -> None:
+    client.add_student(ROOM, student, algorithm, seed=7, hyperparameters=hyperparameters)
+
+
+def hold_copies(stub: Any, stream: RawStream, student: str) -> list[pb.Task]:
+    """The stream's first task and COPIES - 1 more: what a vector env's copies run."""
+    extra = [
+        stub.SampleTask(pb.SampleTaskRequest(classroom_id=ROOM, student_id=student), timeout=10)
+        for _ in range(COPIES - 1)
+    ]
+    return [stream.first.task, *extra]
+
+
+@pytest.mark.parametrize(
+    ("algorithm", "hyperparameters", "sp"),
+    [("alp-gmm", FAST_ALP_GMM, False), ("self-paced", SP, True)],
+    ids=["alp-gmm", "self-paced"],
+)
+def test_a_batch_is_applied_exactly_as_its_results_one_message_each(
+    served: tuple[Any, Any, Path], algorithm: str, hyperparameters: dict, sp: bool
+) -> None:
+    stub, client, db = served
+    add_student(client, "one", algorithm, hyperparameters)
+    add_student(client, "many", algorithm, hyperparameters)
+    one, many = RawStream(stub, "one"), RawStream(stub, "many")
+    tasks_one, tasks_many = hold_copies(stub, one, "one"), hold_copies(stub, many, "many")
+    for _ in range(30):  # 150 episodes: several refits (alp-gmm), updates (self-paced)
+        assert [list(t.values) for t in tasks_one] == [list(t.values) for t in tasks_many]
+        tasks_one = send_one_by_one(one, [result_of(t, sp) for t in tasks_one])
+        tasks_many = send_as_batch(many, [result_of(t, sp) for t in tasks_many])
+        # And a batch of one, beside a single result.
+        tasks_one[0] = send_one_by_one(one, [result_of(tasks_one[0], sp)])[0]
+        tasks_many[0] = send_as_batch(many, [result_of(tasks_many[0], sp)])[0]
+    one.close()
+    many.close()
+    view_one, view_many = client.curriculum(ROOM, "one"), client.curriculum(ROOM, "many")
+    assert same_state(view_one.state, view_many.state)
+    assert view_one.tasks_issued == view_many.tasks_issued
+    assert view_many.version >= 3  # the curriculum moved while batches were applied
+    assert client.get_student(ROOM, "many").episodes == 30 * (COPIES + 1)
+    with sqlite3.connect(db) as conn:
+        rows = dict(conn.execute("SELECT student_key, COUNT(*) FROM events GROUP BY 1"))
+    assert len(set(rows.values())) == 1  # the same durable log, row for row
+
+
+def test_a_retried_batch_is_acknowledged_with_the_same_tasks_not_applied_again(
+    served: tuple[Any, Any, Path],
+) -> None:
+    stub, client, _ = served
+    add_student(client, "s", "alp-gmm", FAST_ALP_GMM)
+    stream = RawStream(stub, "s")
+    batch = pb.EpisodeResults(results=[result_of(t) for t in hold_copies(stub, stream, "s")])
+    first = stream.send(pb.RunEpisodesRequest(results=batch))
+    stream.close()
+    again = RawStream(stub, "s")  # a reconnect re-sends what it had not seen answered
+    retry = again.send(pb.RunEpisodesRequest(results=batch))
+    again.close()
+    assert [a.duplicate for a in first.answers] == [False] * COPIES
+    assert [a.duplicate for a in retry.answers] == [True] * COPIES
+    assert [a.task for a in retry.answers] == [a.task for a in first.answers]
+    assert retry.episodes == first.episodes == COPIES
+    assert client.get_student(ROOM, "s").episodes == COPIES
+
+
+def test_a_refused_result_leaves_the_results_before_it_applied_and_durable(
+    tmp_path: Path,
+) -> None:
+    db = str(tmp_path / "refused.db")
+    with running_service(db) as (_, client):
+        client.create_classroom(ROOM, [0, 0], [3, 6], reward_range=(0.0, 1.0))
+        client.add_student(ROOM, "s", "random", seed=1)
+        channel = grpc.insecure_channel(client.address)
+        stub = pb_grpc.TeacherServiceStub(channel)
+        stream = RawStream(stub, "s")
+        held = hold_copies(stub, stream, "s")
+        results = [result_of(t) for t in held[:2]]
+        # A malformed id or a reward that is not finite is refused before anything is applied.
+        for bad in [pb.EpisodeResult(task_id="t1-x", reward=0.5), result_of(held[2])]:
+            if bad.task_id != "t1-x":
+                bad.reward = float("nan")
+            batch = pb.EpisodeResults(results=[*results, bad])
+            with pytest.raises(grpc.RpcError) as malformed:
+                RawStream(stub, "s").send(pb.RunEpisodesRequest(results=batch))
+            assert malformed.value.code() == grpc.StatusCode.INVALID_ARGUMENT
+            assert client.get_student(ROOM, "s").episodes == 0
+        never_issued = held[0].task_id.rsplit(".", 1)[0] + ".999"
+        results.append(pb.EpisodeResult(task_id=never_issued, reward=0.5))
+        with pytest.raises(grpc.RpcError) as refused:
+            stream.send(pb.RunEpisodesRequest(results=pb.EpisodeResults(results=results)))
+        assert refused.value.code() == grpc.StatusCode.NOT_FOUND
+        assert "never issued" in (refused.value.details() or "")
+        for bad, message in [([], "1 to 1,024"), ([results[0]] * 1025, "got 1,025")]:
+            retry = RawStream(stub, "s")
+            with pytest.raises(grpc.RpcError) as invalid:
+                retry.send(pb.RunEpisodesRequest(results=pb.EpisodeResults(results=bad)))
+            assert invalid.value.code() == grpc.StatusCode.INVALID_ARGUMENT
+            assert message in (invalid.value.details() or "")
+        channel.close()
+        assert client.get_student(ROOM, "s").episodes == 2
+    assert MAX_RESULTS_PER_MESSAGE == 1024
+    with running_service(db) as (_, client):  # restarted from the file
+        assert client.get_student(ROOM, "s").episodes == 2
