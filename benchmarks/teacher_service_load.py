@@ -198,6 +198,7 @@ def client_main(
     interval_s: float,
     start: Any,
     out: Any,
+    batch: int = 1,
 ) -> None:
     """One client process running ``students``, each with its own RunEpisodes stream.
 
@@ -210,7 +211,7 @@ def client_main(
     """
     limit_threads(1, include_torch=False)
     run = _sync_students if kind == "sync" else _aio_students
-    share = Share(address, students, warmups, episodes, interval_s)
+    share = Share(address, students, warmups, episodes, interval_s, batch)
     results, cpu_s = run(share, start, out)
     out.put(("done", (results, cpu_s)))
 
@@ -225,6 +226,9 @@ class Share:
     episodes: int
     interval_s: float
     """Seconds between a student's reports (0: back to back)."""
+    batch: int = 1
+    """Results per RunEpisodes message (``aio`` only): each student holds that many tasks
+    (a vector environment's copies) and reports them together (EpisodeResults)."""
 
     def first_due(self, index: int, now: float) -> float:
         """When student ``index`` reports first: the schedules spread over one interval."""
@@ -301,28 +305,44 @@ def _aio_students(share: Share, start: Any, out: Any) -> tuple[list[tuple[float,
                 classroom_id=CLASSROOM, student_id=student, first_task=True
             )
             await call.write(pb.RunEpisodesRequest(open=opening))
-            response = await call.read()
+            held = [(await call.read()).task]
+            for _ in range(share.batch - 1):  # the other copies' tasks
+                request = pb.SampleTaskRequest(classroom_id=CLASSROOM, student_id=student)
+                held.append(await stub.SampleTask(request))
 
-            async def report(response: Any) -> Any:
-                task = response.task
-                result = pb.EpisodeResult(task_id=task.task_id, reward=reward_of(task.values))
-                await call.write(pb.RunEpisodesRequest(result=result))
-                return await call.read()
+            async def report() -> bool:
+                """Report the held tasks (one message), hold the next ones; whether
+                the curriculum changed."""
+                results = [
+                    pb.EpisodeResult(task_id=task.task_id, reward=reward_of(task.values))
+                    for task in held
+                ]
+                if share.batch == 1:
+                    await call.write(pb.RunEpisodesRequest(result=results[0]))
+                    response = await call.read()
+                    held[0] = response.task
+                else:
+                    batch = pb.EpisodeResults(results=results)
+                    await call.write(pb.RunEpisodesRequest(results=batch))
+                    response = await call.read()
+                    held[:] = [answer.task for answer in response.answers]
+                return bool(response.curriculum_changed)
 
-            for _ in range(warmup):
-                response = await report(response)
+            for _ in range(max(1, warmup // share.batch)):
+                await report()
             warmed += 1
             if warmed == len(share.students):
                 all_warm.set()
             await go.wait()
             loop = asyncio.get_running_loop()
             due = share.first_due(index, loop.time())
-            for _ in range(share.episodes):
+            for _ in range(share.episodes // share.batch):
                 wait_s, due = share.pace(due, loop.time())
                 await asyncio.sleep(wait_s)
                 t0 = time.perf_counter()
-                response = await report(response)
-                results.append((time.perf_counter() - t0, response.curriculum_changed))
+                changed = await report()
+                # One entry per report, each with its message's latency.
+                results.extend([(time.perf_counter() - t0, changed)] * share.batch)
             await call.done_writing()
 
         tasks = [
@@ -353,6 +373,7 @@ def run_load(
     stagger: int,
     rate: float = 0.0,
     counters: Callable[[], dict[str, float]] | None = None,
+    batch: int = 1,
 ):
     """Each student warms up ``warmup`` + a share of ``stagger`` episodes, so that their
     refits (every ``stagger`` = fit_rate episodes) are spread in time as they would be for
@@ -378,6 +399,7 @@ def run_load(
                 interval_s,
                 start,
                 out,
+                batch,
             ),
         )
         for p in range(processes)

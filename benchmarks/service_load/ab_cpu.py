@@ -1,6 +1,6 @@
 """Server CPU per ALP-GMM report: this checkout against another, and the asyncio echo.
 
-    .venv/bin/python benchmarks/service_load/ab_cpu.py OTHER_ROOT [--rounds 3] [--rate R]
+    .venv/bin/python benchmarks/service_load/ab_cpu.py OTHER_ROOT [--rounds 3] [--rate R] [--batch N]
 
 OTHER_ROOT is a checkout of the code to compare with (e.g. ``git worktree add
 /tmp/base <commit>``); its server runs with this checkout's interpreter and
@@ -18,7 +18,10 @@ cores. It is printed per round and as the median of the rounds, with the ratios
 this / other and this / echo. ``refit_share`` is the part of it spent fitting GMMs in
 the refit worker: work the echo server has no counterpart for. ``threads`` splits the
 server process's own CPU per report by thread (the event loop, the store's writer, grpc's
-threads), from the OS thread names the service sets.
+threads), from the OS thread names the service sets. ``--batch N`` adds a ``batched`` row:
+this checkout's server with each student reporting N results per RunEpisodes message
+(EpisodeResults, as the copies of a vector environment), against the echo's one per
+message.
 """
 
 from __future__ import annotations
@@ -62,7 +65,9 @@ def thread_cpu_s(pid: int) -> dict[str, float]:
     return groups
 
 
-def run_teacher(root: Path, algorithm: str = "alp-gmm", rate: float = 0.0) -> dict[str, Any]:
+def run_teacher(
+    root: Path, algorithm: str = "alp-gmm", rate: float = 0.0, batch: int = 1
+) -> dict[str, Any]:
     """The load against one checkout's server, and where its CPU went in the timed part:
     ``refit_share`` is the part spent in its refit worker process (GMM fits), ``threads``
     the server process's own CPU per report by thread (see :func:`thread_cpu_s`; threads
@@ -76,7 +81,9 @@ def run_teacher(root: Path, algorithm: str = "alp-gmm", rate: float = 0.0) -> di
 
     try:
         bench.setup_classroom(address, SHAPE[0], algorithm)
-        result = bench.run_load("aio", address, server.pid, *SHAPE, rate, counters=counters)
+        result = bench.run_load(
+            "aio", address, server.pid, *SHAPE, rate, counters=counters, batch=batch
+        )
         spent = result.pop("counted_s")
         tree, own = spent.pop("(tree)"), spent.pop("(own)")
         threads = {
@@ -108,6 +115,13 @@ def main() -> None:
         default=0.0,
         help="reports per second in all, paced (an offered load: compare p99); 0 saturates",
     )
+    parser.add_argument(
+        "--batch",
+        type=int,
+        default=0,
+        help="also run this checkout with N results per RunEpisodes message (EpisodeResults: "
+        "each student holds N tasks, as a vector environment's copies): the 'batched' row",
+    )
     args = parser.parse_args()
     limit_threads(1, include_torch=False)
     print(describe())
@@ -121,6 +135,8 @@ def main() -> None:
     # The service's own machinery (streams, registry, store) under a teacher that does
     # almost nothing: what ALP-GMM's work (refits, nearest neighbours) adds shows beside it.
     runs["random"] = lambda: run_teacher(ROOT, "random", rate)
+    if args.batch > 1:
+        runs["batched"] = lambda: run_teacher(ROOT, rate=rate, batch=args.batch)
     order = list(runs)
     cpu: dict[str, list[float]] = {name: [] for name in runs}
     p99: dict[str, list[float]] = {name: [] for name in runs}
@@ -141,6 +157,11 @@ def main() -> None:
         f"other / echo {median['other'] / median['echo']:.2f}, "
         f"random (this checkout, random teacher) / echo {median['random'] / median['echo']:.2f}"
     )
+    if "batched" in median:
+        print(
+            f"batched ({args.batch} results per message, this checkout) / echo (one per "
+            f"message) {median['batched'] / median['echo']:.2f}"
+        )
 
 
 if __name__ == "__main__":
