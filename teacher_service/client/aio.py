@@ -512,13 +512,9 @@ class AsyncEpisodeStream:
     async def _with_retries(
         self, step: Callable[[], Awaitable[pb.RunEpisodesResponse]]
     ) -> IssuedTask:
-        async def attempt() -> IssuedTask:
-            self.last = response = await step()
-            return convert.task_from_proto(response.task)
-
         try:
-            return await retry_async(
-                attempt,
+            response = await retry_async(
+                step,
                 self.client.config.backoff,
                 _stream_transient,
                 on_retry=lambda error, sleep_s: self.close(),
@@ -526,6 +522,8 @@ class AsyncEpisodeStream:
         except _StreamBroke as error:
             self.close()  # any failure ends the call: the next report reopens the stream
             raise error_for(error.code, error.details) from None
+        self.last = response
+        return convert.task_from_proto(response.task)
 
     async def first(self) -> IssuedTask:
         """Open the stream and get the first task."""

@@ -79,11 +79,7 @@ def _private_loop() -> asyncio.AbstractEventLoop | None:
     global _main_loop, _main_loop_pid
     if threading.current_thread() is not threading.main_thread():
         return None
-    try:
-        asyncio.get_running_loop()
-    except RuntimeError:
-        pass
-    else:
+    if asyncio._get_running_loop() is not None:
         return None
     loop = _main_loop
     if loop is not None and _main_loop_pid == os.getpid():
