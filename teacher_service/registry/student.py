@@ -170,10 +170,8 @@ class Student:
         May refit (:meth:`Teacher.next_update_refits`): the caller runs it off the loop then.
         """
         task = self.outstanding[n]
-        if episode is None:
-            self.teacher.update(task, reward)  # raises ValueError, changing nothing
-        else:
-            self.teacher.update_episode(task, reward, episode)
+        # The reward was checked at the edge (check_reward); the task is the teacher's.
+        self.teacher.learn_issued(task, reward, episode)  # ValueError: nothing changed
         del self.outstanding[n]
         self._logged()
         self.recent.append((task, reward))

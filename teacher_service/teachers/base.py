@@ -167,6 +167,19 @@ class Teacher(ABC):
         raw = self.reward_range.validate(reward)
         self._record(checked_task, raw)
 
+    def learn_issued(
+        self, task: np.ndarray, reward: float, episode: EpisodeData | None = None
+    ) -> None:
+        """Learn from the episode of a task this teacher issued, whose return the caller
+        has checked (a finite float): what the teacher service calls, which validates a
+        report once at its edge. The task is the teacher's own draw (or the logged one a
+        replay restores), so it is not validated again; episode data still is, by the
+        teachers that read it (:meth:`update_episode`)."""
+        if episode is None and not self.needs_values:
+            self._record(task, reward)
+        else:
+            self.update_episode(task, reward, episode if episode is not None else EpisodeData())
+
     def _record(self, task: np.ndarray, raw_reward: float) -> None:
         """Apply an already validated episode (used by composite teachers too)."""
         self._update(task, raw_reward, self.reward_range.normalise(raw_reward))
