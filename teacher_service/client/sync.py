@@ -32,6 +32,7 @@ one :class:`AsyncTeacherClient` (one channel) per loop it is used on; a child pr
 from __future__ import annotations
 
 import asyncio
+import concurrent.futures
 import functools
 import os
 import threading
@@ -124,20 +125,24 @@ def _run_on(loop: asyncio.AbstractEventLoop, own: bool, coroutine: Coroutine[Any
     return asyncio.run_coroutine_threadsafe(coroutine, loop).result()
 
 
+_FINISH_WAIT_S = 10.0
+
+
 def _finish_on(loop: asyncio.AbstractEventLoop, coroutine: Coroutine[Any, Any, None]) -> None:
     """Run ``coroutine`` (a clean-up) on ``loop`` from whichever thread this is: at once
     where this thread can wait for it, else the next time that loop runs."""
     if loop.is_closed():
         coroutine.close()
     elif loop.is_running():
-        try:
-            running = asyncio.get_running_loop()
-        except RuntimeError:
-            running = None
-        if running is loop:
+        if asyncio._get_running_loop() is loop:
             loop.create_task(coroutine)
-        else:
-            asyncio.run_coroutine_threadsafe(coroutine, loop).result()
+            return
+        done = asyncio.run_coroutine_threadsafe(coroutine, loop)
+        try:
+            # The main thread's loop may stop before it gets to it: then it runs there later.
+            done.result(timeout=_FINISH_WAIT_S)
+        except concurrent.futures.TimeoutError:
+            pass
     elif _private_loop() is loop:
         loop.run_until_complete(coroutine)
     else:
