@@ -352,16 +352,19 @@ class _Loop:
                 nxt = rows[i + 1]
                 state.pending = PendingTask(nxt["task_id"], nxt["task"])
             else:  # the replayed episode started where the journalled one did
-                self._report(row["task_id"], row["reward"], row["task"], row["steps"])
+                self._report(row["task_id"], row["reward"], row["steps"])
             self._after_episode()
         return len(rows)
 
-    def _report(self, task_id: str, reward: float, task: list[float], steps: int) -> None:
-        # Steps and the initial observation: read only by a teacher that learns from
-        # value estimates (Self-Paced), whose requests the stream's value_fn answers.
+    def _report(self, task_id: str, reward: float, steps: int) -> None:
+        # The task id names the task: the service holds its values, so they are not sent
+        # back. Steps and the initial observation: read only by a teacher that learns
+        # from value estimates (Self-Paced), whose requests the stream's value_fn answers.
         observation = self.learner.initial_observation()
         issued = self._retrying(
-            lambda: self.stream.report(task_id, reward, task, steps, observation)
+            lambda: self.stream.report(
+                task_id, reward, steps=steps, initial_observation=observation
+            )
         )
         self.state.pending = PendingTask(issued.task_id, issued.values.tolist())
 
@@ -384,7 +387,7 @@ class _Loop:
             self.journal.append(line)
             if self.worker.store is not None:
                 self.worker.store.push_row(state.episodes, line)
-            self._report(pending.task_id, reward, pending.task, steps)
+            self._report(pending.task_id, reward, steps)
             self._after_episode()
         self._finish(stop_at)
 

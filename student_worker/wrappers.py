@@ -242,7 +242,6 @@ class CurriculumWrapper(gym.Wrapper[Any, Any, Any, Any]):
                     task.task_id,
                     episode_return,
                     next_task=self.prefetch,
-                    task=task.values,
                     steps=self.episode_steps,
                     initial_observation=self._initial_observation,
                     value_fn=value_fn,
