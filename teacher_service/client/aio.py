@@ -511,7 +511,7 @@ class AsyncEpisodeStream:
 
     async def _with_retries(
         self, step: Callable[[], Awaitable[pb.RunEpisodesResponse]]
-    ) -> IssuedTask:
+    ) -> pb.RunEpisodesResponse:
         try:
             response = await retry_async(
                 step,
@@ -523,11 +523,12 @@ class AsyncEpisodeStream:
             self.close()  # any failure ends the call: the next report reopens the stream
             raise error_for(error.code, error.details) from None
         self.last = response
-        return convert.task_from_proto(response.task)
+        return response
 
     async def first(self) -> IssuedTask:
         """Open the stream and get the first task."""
-        return await self._with_retries(lambda: self._open(first_task=True))
+        response = await self._with_retries(lambda: self._open(first_task=True))
+        return convert.task_from_proto(response.task)
 
     async def report(
         self,
@@ -567,7 +568,71 @@ class AsyncEpisodeStream:
                 raise calls.values_asked_too_often(calls.MAX_VALUE_ROUNDS)
             return response
 
-        return await self._with_retries(step)
+        return convert.task_from_proto((await self._with_retries(step)).task)
+
+    async def report_many(
+        self,
+        task_ids: Sequence[str],
+        rewards: Sequence[float] | np.ndarray,
+        steps: Sequence[int] | np.ndarray | None = None,
+        initial_observations: Sequence[Any] | np.ndarray | None = None,
+        successes: Sequence[bool | None] | np.ndarray | None = None,
+    ) -> list[IssuedTask]:
+        """Report several episodes at once (one EpisodeResults message, where a vector
+        environment's copies ended together) and get the next task of each, in their
+        order: applied exactly as the same reports sent one by one with :meth:`report`,
+        in one durable step of the service. The other arguments are per episode, as
+        :meth:`report`'s; a value request is answered on the stream (by :attr:`value_fn`)
+        and the episodes after the one that needed it are sent again with it. A break
+        reopens the stream and sends the episodes not yet answered."""
+        count = len(task_ids)
+        if len(rewards) != count or any(
+            column is not None and len(column) != count
+            for column in (steps, initial_observations, successes)
+        ):
+            raise ValueError(f"report_many needs one value per episode in each argument ({count})")
+        results = [
+            calls.result(
+                task_ids[i],
+                rewards[i],
+                None,
+                0 if steps is None else int(steps[i]),
+                None if initial_observations is None else initial_observations[i],
+                success=None if successes is None else successes[i],
+            )
+            for i in range(count)
+        ]
+        answered: list[pb.EpisodeAnswer] = []
+
+        async def step() -> pb.RunEpisodesResponse:
+            if self._call is None:
+                await self._open(first_task=False)
+            pending, asked = results[len(answered) :], 0
+            while True:
+                batch = pb.EpisodeResults(results=pending)
+                response = await self._exchange(pb.RunEpisodesRequest(results=batch))
+                answered.extend(response.answers)
+                pending = pending[len(response.answers) :]
+                if not response.HasField("value_request"):
+                    return response
+                asked = 1 if response.answers else asked + 1
+                if asked > calls.MAX_VALUE_ROUNDS:
+                    self.close()
+                    raise calls.values_asked_too_often(calls.MAX_VALUE_ROUNDS)
+                wanted = convert.value_request_from_proto(response.value_request)
+                try:
+                    answer = await _value_answer(wanted, self.value_fn)
+                except BaseException:
+                    self.close()  # the server waits for this answer: start afresh
+                    raise
+                valued = pb.EpisodeResult()
+                valued.CopyFrom(pending[0])
+                valued.values.CopyFrom(answer)
+                pending = [valued, *pending[1:]]
+
+        if count:
+            await self._with_retries(step)
+        return [convert.task_from_proto(answer.task) for answer in answered]
 
 
 async def _value_answer(

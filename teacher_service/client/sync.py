@@ -425,6 +425,7 @@ class EpisodeStream:
 
     first = _blocking_stream(AsyncEpisodeStream.first)
     report = _blocking_stream(AsyncEpisodeStream.report)
+    report_many = _blocking_stream(AsyncEpisodeStream.report_many)
 
     def close(self) -> None:
         """End the call (the next report opens another)."""

@@ -232,3 +232,98 @@ def test_a_refused_result_leaves_the_results_before_it_applied_and_durable(
     assert MAX_RESULTS_PER_MESSAGE == 1024
     with running_service(db) as (_, client):  # restarted from the file
         assert client.get_student(ROOM, "s").episodes == 2
+
+
+# -- the Python clients' report_many ----------------------------------------------------
+
+
+def _run_copies(stream: Any, held: list[Any], rounds: int, sp: bool) -> list[list[float]]:
+    """Drive COPIES held tasks for ``rounds`` rounds with ``stream.report_many``; every
+    task the copies ran, in order."""
+    ran = []
+    for _ in range(rounds):
+        ran.extend(task.values.tolist() for task in held)
+        held = stream.report_many(
+            [task.task_id for task in held],
+            [0.0 if sp else reward_of(task.values) for task in held],
+            steps=[1 + int(task.values[0] * 2) % 5 for task in held] if sp else None,
+            initial_observations=[observation_of(task.values) for task in held] if sp else None,
+        )
+    return ran
+
+
+def _run_one_by_one(stream: Any, held: list[Any], rounds: int, sp: bool) -> list[list[float]]:
+    ran = []
+    for _ in range(rounds):
+        ran.extend(task.values.tolist() for task in held)
+        held = [
+            stream.report(
+                task.task_id,
+                0.0 if sp else reward_of(task.values),
+                steps=1 + int(task.values[0] * 2) % 5 if sp else 0,
+                initial_observation=observation_of(task.values) if sp else None,
+            )
+            for task in held
+        ]
+    return ran
+
+
+@pytest.mark.parametrize(
+    ("algorithm", "hyperparameters", "sp"),
+    [("alp-gmm", FAST_ALP_GMM, False), ("self-paced", SP, True)],
+    ids=["alp-gmm", "self-paced"],
+)
+def test_report_many_is_report_one_by_one(
+    served: tuple[Any, Any, Path], algorithm: str, hyperparameters: dict, sp: bool
+) -> None:
+    """TeacherClient's EpisodeStream.report_many (the facade of the asyncio stream's)
+    gives the tasks and the curriculum that as many report() calls give, value requests
+    answered by the stream's value_fn."""
+    _, client, _ = served
+    ran = {}
+    for student, drive in [("one", _run_one_by_one), ("many", _run_copies)]:
+        add_student(client, student, algorithm, hyperparameters)
+        with client.episodes(ROOM, student, value_fn=value_of) as stream:
+            held = [stream.first()] + [client.sample_task(ROOM, student) for _ in range(3)]
+            ran[student] = drive(stream, held, 25, sp)
+            assert stream.last is not None  # the latest response (after a value round:
+            # the answers to the episodes sent again with their values)
+            assert (0 < len(stream.last.answers) <= COPIES) == (student == "many")
+    assert ran["one"] == ran["many"]
+    assert same_state(client.curriculum(ROOM, "one").state, client.curriculum(ROOM, "many").state)
+    assert client.get_student(ROOM, "many").episodes == 25 * COPIES
+
+
+def test_report_many_rides_out_a_server_restart(tmp_path: Path) -> None:
+    """A kill -9 between two report_many calls: the next one reopens the stream to the
+    restarted server and continues exactly (nothing lost, nothing applied twice)."""
+    from teacher_service.client import TeacherClient
+    from tests.teacher_service.test_service_restart import Serve
+
+    db = tmp_path / "restart.db"
+    server = Serve(db)
+    port = server.address.rsplit(":", 1)[1]
+    client = TeacherClient(server.address, retries=8, backoff_s=0.2)
+    client.create_classroom(ROOM, [0, 0], [3, 6], reward_range=(0.0, 1.0))
+    client.add_student(ROOM, "s", "alp-gmm", seed=3, hyperparameters=FAST_ALP_GMM)
+    client.add_student(ROOM, "ref", "alp-gmm", seed=3, hyperparameters=FAST_ALP_GMM)
+    reference = []
+    with client.episodes(ROOM, "ref") as stream:
+        held = [stream.first()] + [client.sample_task(ROOM, "ref") for _ in range(3)]
+        reference = _run_copies(stream, held, 20, False)
+    stream = client.episodes(ROOM, "s")
+    held = [stream.first()] + [client.sample_task(ROOM, "s") for _ in range(3)]
+    ran = _run_copies(stream, held, 10, False)
+    held = [stream.last.answers[i].task for i in range(COPIES)]  # type: ignore[union-attr]
+    server.kill9()
+    server = Serve(db, f"127.0.0.1:{port}")
+    try:
+        from teacher_service import convert
+
+        ran += _run_copies(stream, [convert.task_from_proto(t) for t in held], 10, False)
+        stream.close()
+        assert ran == reference
+        assert client.get_student(ROOM, "s").episodes == 20 * COPIES
+    finally:
+        client.close()
+        server.kill9()
