@@ -91,15 +91,7 @@ class AsyncTeacherClient:
 
     @classmethod
     def from_config(cls, config: ChannelConfig) -> AsyncTeacherClient:
-        return cls(
-            config.address,
-            config.token,
-            config.tls,
-            config.timeout,
-            config.retries,
-            config.backoff_s,
-            config.tls_server_name,
-        )
+        return cls(*config.arguments())
 
     def __reduce__(self) -> tuple[Any, ...]:
         # A gRPC channel cannot cross processes (or event loops); its configuration can.
@@ -525,6 +517,16 @@ class AsyncEpisodeStream:
         self.last = response
         return response
 
+    async def _answer(self, message: pb.ValueRequest) -> pb.ValueAnswer:
+        """:attr:`value_fn`'s answer to the service's value request; should it fail, the
+        call ends (the server waits for this answer: the next report starts afresh)."""
+        wanted = convert.value_request_from_proto(message)
+        try:
+            return await _value_answer(wanted, self.value_fn)
+        except BaseException:
+            self.close()
+            raise
+
     async def first(self) -> IssuedTask:
         """Open the stream and get the first task."""
         response = await self._with_retries(lambda: self._open(first_task=True))
@@ -553,12 +555,7 @@ class AsyncEpisodeStream:
             for _ in range(calls.MAX_VALUE_ROUNDS):
                 if not response.HasField("value_request"):
                     return response
-                wanted = convert.value_request_from_proto(response.value_request)
-                try:
-                    answer = await _value_answer(wanted, self.value_fn)
-                except BaseException:
-                    self.close()  # the server waits for this answer: start afresh
-                    raise
+                answer = await self._answer(response.value_request)
                 valued = pb.RunEpisodesRequest()
                 valued.result.CopyFrom(result)
                 valued.result.values.CopyFrom(answer)
@@ -619,12 +616,7 @@ class AsyncEpisodeStream:
                 if asked > calls.MAX_VALUE_ROUNDS:
                     self.close()
                     raise calls.values_asked_too_often(calls.MAX_VALUE_ROUNDS)
-                wanted = convert.value_request_from_proto(response.value_request)
-                try:
-                    answer = await _value_answer(wanted, self.value_fn)
-                except BaseException:
-                    self.close()  # the server waits for this answer: start afresh
-                    raise
+                answer = await self._answer(response.value_request)
                 valued = pb.EpisodeResult()
                 valued.CopyFrom(pending[0])
                 valued.values.CopyFrom(answer)

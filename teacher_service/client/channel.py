@@ -60,6 +60,18 @@ class ChannelConfig:
     backoff_s: float = 0.05
     tls_server_name: str | None = None
 
+    def arguments(self) -> tuple[Any, ...]:
+        """The clients' constructor arguments, in their order (``from_config``)."""
+        return (
+            self.address,
+            self.token,
+            self.tls,
+            self.timeout,
+            self.retries,
+            self.backoff_s,
+            self.tls_server_name,
+        )
+
     @property
     def backoff(self) -> Backoff:
         """The back-off of both the channel's retry policy and the stream's reconnects."""

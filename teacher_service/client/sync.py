@@ -257,15 +257,7 @@ class TeacherClient:
 
     @classmethod
     def from_config(cls, config: ChannelConfig) -> TeacherClient:
-        return cls(
-            config.address,
-            config.token,
-            config.tls,
-            config.timeout,
-            config.retries,
-            config.backoff_s,
-            config.tls_server_name,
-        )
+        return cls(*config.arguments())
 
     def __reduce__(self) -> tuple[Any, ...]:
         # A gRPC channel cannot cross processes; its configuration can.

@@ -86,6 +86,12 @@ def curricula(registry: BlockingRegistry) -> list[Any]:
     return out
 
 
+def assert_same_curricula(live: BlockingRegistry, reference: BlockingRegistry) -> None:
+    for live_view, reference_view in zip(curricula(live), curricula(reference), strict=True):
+        assert same_state(live_view[0], reference_view[0])
+        assert live_view[1:] == reference_view[1:]
+
+
 @pytest.fixture(scope="module")
 def prior() -> dict[str, Any]:
     return first_prior()
@@ -109,9 +115,7 @@ def test_restart_continues_exactly_as_if_never_stopped(tmp_path: Path, prior: di
         if cut != 40:
             live.close()
     assert got == expected
-    for live_view, reference_view in zip(curricula(live), curricula(reference), strict=True):
-        assert same_state(live_view[0], reference_view[0])
-        assert live_view[1:] == reference_view[1:]
+    assert_same_curricula(live, reference)
     live.close()
     reference.close()
 
@@ -708,8 +712,6 @@ def test_a_schema_6_database_with_two_rows_per_report_continues_exactly(
         assert merged.fetchone() == (16 * len(STUDENTS),)
     assert version == (str(SCHEMA_VERSION),)
     restarted = BlockingRegistry(Store(db))
-    for live_view, reference_view in zip(curricula(restarted), curricula(reference), strict=True):
-        assert same_state(live_view[0], reference_view[0])
-        assert live_view[1:] == reference_view[1:]
+    assert_same_curricula(restarted, reference)
     restarted.close()
     reference.close()
