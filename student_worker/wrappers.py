@@ -55,7 +55,7 @@ from __future__ import annotations
 
 import os
 from collections.abc import Callable, Mapping
-from typing import Any, SupportsFloat
+from typing import TYPE_CHECKING, Any, SupportsFloat
 
 import gymnasium as gym
 import numpy as np
@@ -64,6 +64,9 @@ from teacher_service.client import TeacherClient, ValuesNeededError, calls
 from teacher_service.client.retry import Backoff, retry
 from teacher_service.errors import NotFoundError
 from teacher_service.models import IssuedTask
+
+if TYPE_CHECKING:
+    from student_worker.episode_batch import EpisodeBatch
 
 __all__ = ["ApplyTask", "CurriculumConfigError", "CurriculumWrapper"]
 
@@ -94,6 +97,14 @@ class CurriculumWrapper(gym.Wrapper[Any, Any, Any, Any]):
             ``Box`` space, a list of observations for another space), and returns ``n``
             numbers, the current policy's values of them (a critic's ``V(s)``, or
             ``Q(s, pi(s))``).
+        batch: an :class:`~student_worker.episode_batch.EpisodeBatch` of the same student
+            that the sub-envs of a ``SyncVectorEnv`` share: the episodes that end in one
+            vector step go to the service as one message, sent at the next ``reset`` of
+            one of them (``client`` then names the batch's service: its client, its
+            address or a client of its configuration; the wrapper calls through the
+            batch's client; its ``value_fn`` defaults to the batch's; ``prefetch`` must
+            stay True).
+            ``batch.wrap(env)`` makes such a wrapper.
 
     Raises:
         CurriculumConfigError: an unknown classroom or student, or dimension names the env
@@ -111,8 +122,14 @@ class CurriculumWrapper(gym.Wrapper[Any, Any, Any, Any]):
         reconnect_timeout_s: float = 120.0,
         prefetch: bool = True,
         value_fn: Callable[[Any], Any] | None = None,
+        batch: EpisodeBatch | None = None,
     ) -> None:
         super().__init__(env)
+        self.batch = batch
+        """The batch this wrapper's episodes are sent with (None: one report each)."""
+        self._unsent = False  # the last episode ended and waits in the batch
+        if batch is not None:
+            value_fn = batch.value_fn if value_fn is None else value_fn
         self.value_fn = value_fn
         self._initial_observation: np.ndarray | None = None
         self.classroom_id = classroom_id
@@ -120,11 +137,21 @@ class CurriculumWrapper(gym.Wrapper[Any, Any, Any, Any]):
         self.apply_task = apply_task
         self.prefetch = prefetch
         self._next: IssuedTask | None = None  # issued with the last report (prefetch)
-        self._owns_client = not isinstance(client, TeacherClient) or client.pid != os.getpid()
-        if isinstance(client, TeacherClient):
+        if batch is not None:
+            # The batch's calls and the wrapper's go through the batch's client.
+            batch._check_member(self, client)
+            self.client, self._owns_client = batch.client, False
+            if not prefetch:
+                raise CurriculumConfigError(
+                    f"{self._where()}: prefetch=False with batch=: a batch always brings "
+                    "each episode's next task"
+                )
+        elif isinstance(client, TeacherClient):
+            self._owns_client = client.pid != os.getpid()
             # A client made in the parent of a forked sub-env: its channel is unusable here.
             self.client = client if client.pid == os.getpid() else client.from_config(client.config)
         else:
+            self._owns_client = True
             self.client = TeacherClient(client)
         # Jitter: the sub-envs of a vector env that lost the server together retry apart.
         self.backoff = Backoff(
@@ -146,6 +173,8 @@ class CurriculumWrapper(gym.Wrapper[Any, Any, Any, Any]):
         """Episodes cut by a reset before they ended (not reported; their task rerun)."""
         self._ended = True  # no episode running: a reset starts one with a new task
         self._values: dict[str, float] = {}
+        if batch is not None:
+            batch._join(self)
 
     # -- set-up ----------------------------------------------------------------------
 
@@ -191,13 +220,17 @@ class CurriculumWrapper(gym.Wrapper[Any, Any, Any, Any]):
     ) -> tuple[Any, dict[str, Any]]:
         if not self._ended:
             self.cut += 1  # keep self.task: the cut task runs again, from the start
-        elif self._next is not None:
-            self.task, self._next = self._next, None
         else:
-            request_id = calls.new_request_id()  # the same on every retry: one task issued
-            self.task = self._retrying(
-                lambda: self.client.sample_task(self.classroom_id, self.student_id, request_id)
-            )
+            if self._unsent:
+                assert self.batch is not None
+                self.batch.send()  # every waiting episode, this one's too: its next task
+            if self._next is not None:
+                self.task, self._next = self._next, None
+            else:
+                request_id = calls.new_request_id()  # the same on every retry: one task
+                self.task = self._retrying(
+                    lambda: self.client.sample_task(self.classroom_id, self.student_id, request_id)
+                )
         assert self.task is not None
         values = self._values = self.task_values()
         task_options = self._task_options(values)
@@ -226,8 +259,31 @@ class CurriculumWrapper(gym.Wrapper[Any, Any, Any, Any]):
         self.episode_return += float(reward)
         self.episode_steps += 1
         if terminated or truncated:
-            self._report(_success_of(info))
+            if self.batch is None:
+                self._report(_success_of(info))
+            else:
+                self._hand_over(_success_of(info))
         return obs, reward, terminated, truncated, self._add_info(info)
+
+    def _hand_over(self, success: bool | None) -> None:
+        """The batch keeps the ended episode; the next reset (or close) sends it."""
+        assert self.batch is not None and self.task is not None
+        self.batch._add(
+            self,
+            self.task.task_id,
+            self.episode_return,
+            self.episode_steps,
+            self._initial_observation,
+            success,
+        )
+        self._ended = self._unsent = True
+
+    def _sent(self, next_task: IssuedTask, teacher_episodes: int | None) -> None:
+        """The batch sent this wrapper's episode: ``next_task`` is its next task."""
+        self._next, self._unsent = next_task, False
+        if teacher_episodes is not None:
+            self.teacher_episodes = teacher_episodes
+        self.reported += 1
 
     def _report(self, success: bool | None = None) -> None:
         task = self.task
@@ -293,9 +349,15 @@ class CurriculumWrapper(gym.Wrapper[Any, Any, Any, Any]):
         return info
 
     def close(self) -> None:
-        super().close()
-        if self._owns_client:
-            self.client.close()
+        """Close the env (and the client the wrapper made); with a batch, first send what
+        waits in it (the last of its wrappers to close closes it)."""
+        try:
+            if self.batch is not None:
+                self.batch._leave(self)
+        finally:
+            super().close()
+            if self._owns_client:
+                self.client.close()
 
 
 def _success_of(info: Mapping[str, Any]) -> bool | None:
