@@ -20,7 +20,8 @@ What it does, episode by episode:
   another reset (``prefetch=False``: two round trips, none left outstanding).
 * ``info`` (of ``reset`` and of every ``step``) holds ``task`` (``{name: value}``),
   ``task_id`` and ``teacher_episodes``, the student's applied episodes as the teacher
-  last said (after this episode's report, on its last step).
+  last said (after this episode's report, on its last step; with a ``batch``, after the
+  last batch sent: see below).
 * A teacher that learns from the student's value estimates (``self-paced``) needs each
   episode's steps (always reported) and initial observation, and, at its update points,
   the values of recent initial observations under the current policy: pass ``value_fn``
@@ -49,6 +50,20 @@ is reopened from its configuration). With ``AsyncVectorEnv`` use ``context="spaw
 ``"forkserver"``) when the parent process has used gRPC: a process forked from one with
 running gRPC threads is not safe. Sub-envs may share one student (each holds its own
 outstanding task) or have one each.
+
+Sub-envs of a ``SyncVectorEnv`` that share one student can share an
+:class:`~student_worker.episode_batch.EpisodeBatch` (``batch=``, or ``batch.wrap(env)``):
+the step that ends an episode then hands it to the batch instead of reporting it, and the
+next ``reset`` of a sub-env whose episode waits sends every waiting episode as one
+``EpisodeResults`` message on the student's RunEpisodes stream, which brings the next task
+of each. With the default (NEXT_STEP) autoreset that is one message per vector step,
+whatever the number of sub-envs that ended in it; the service applies it exactly as the
+same reports one by one. Everything above holds with a batch, with these differences: the
+report leaves at the next reset (value requests are answered there), or at ``close``
+(which sends what waits: close the vector env); ``teacher_episodes`` on an episode's last
+step is the count before its batch, and updates at the reset that sends it; the first
+task of each sub-env still comes from SampleTask. A batch belongs to one process and
+refuses to be pickled or used in another (``AsyncVectorEnv``).
 """
 
 from __future__ import annotations

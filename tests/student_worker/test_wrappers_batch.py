@@ -237,9 +237,10 @@ def test_without_value_fn_a_batch_says_what_to_pass() -> None:
                 _, _, terminated, truncated, _ = env.step(env.action_space.sample())
                 if terminated or truncated:
                     env.reset()
-        assert batch.pending == 1  # kept: nothing lost, sent with a value_fn or not at all
-        batch._pending.clear()
-        env.close()
+        assert batch.pending == 1  # kept, not dropped: close tries again, and says so
+        with pytest.raises(CurriculumConfigError, match="value_fn"):
+            env.close()
+        assert batch.pending == 1 and env.reported == 0
 
 
 def test_the_env_s_is_success_reaches_the_teacher_through_a_batch() -> None:
