@@ -1,6 +1,7 @@
 """Server CPU per ALP-GMM report: this checkout against another, and the asyncio echo.
 
-    .venv/bin/python benchmarks/service_load/ab_cpu.py OTHER_ROOT [--rounds 3] [--rate R] [--batch N]
+    .venv/bin/python benchmarks/service_load/ab_cpu.py OTHER_ROOT [--rounds 3] [--rate R]
+        [--batch N]
 
 OTHER_ROOT is a checkout of the code to compare with (e.g. ``git worktree add
 /tmp/base <commit>``); its server runs with this checkout's interpreter and

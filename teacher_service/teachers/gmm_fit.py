@@ -202,12 +202,14 @@ class _Layout:
     ks: np.ndarray  # (M,) components per model
     starts: np.ndarray  # (M,) first stacked index of each model
     model_of: np.ndarray  # (C,) model of each stacked component
+    present: np.ndarray  # (M, k_max): True at the components a model has, row by row
 
     @classmethod
     def of(cls, ks: Sequence[int] | np.ndarray) -> _Layout:
         counts = np.asarray(ks, dtype=np.int64)
         starts = np.concatenate([[0], np.cumsum(counts)[:-1]])
-        return cls(counts, starts, np.repeat(np.arange(counts.size), counts))
+        present = np.arange(int(counts.max()))[None, :] < counts[:, None]
+        return cls(counts, starts, np.repeat(np.arange(counts.size), counts), present)
 
     def components_of(self, models: np.ndarray) -> np.ndarray:
         """Stacked indices of the components of ``models`` (kept in model order)."""
@@ -337,16 +339,22 @@ def _seeding_draws(
     m_count, k_max = ks.size, int(ks.max())
     first = np.empty(m_count, dtype=np.int64)
     uniforms = np.zeros((m_count, max(k_max - 1, 1), max(trials)))
-    uniform_weights = np.ones(n) / n
+    sizes = [(int(k) - 1) * t for k, t in zip(ks, trials, strict=True)]
+    if not legacy:
+        # Every model's RandomState(seed) makes the same calls in the same order, so
+        # their streams are one: the same first centre, then each model's uniforms are
+        # the first (k - 1) x trials numbers of one uniform draw (what a draw of that
+        # size would give). One stream instead of one per model: the same numbers.
+        state = np.random.RandomState(seed)
+        first[:] = state.choice(n, p=np.ones(n) / n)
+        shared = state.uniform(size=max(sizes))
     for m, k in enumerate(ks):
         if legacy:
             stream = np.random.default_rng([seed, int(k)])
             first[m] = stream.integers(n)
             draws = stream.random((int(k) - 1, trials[m]))
         else:
-            state = np.random.RandomState(seed)
-            first[m] = state.choice(n, p=uniform_weights)
-            draws = state.uniform(size=(int(k) - 1, trials[m]))
+            draws = shared[: sizes[m]].reshape(int(k) - 1, trials[m])
         uniforms[m, : k - 1, : trials[m]] = draws
         uniforms[m, : k - 1, trials[m] :] = draws[:, :1]
     return first, uniforms
@@ -689,8 +697,12 @@ def _e_step(
 ) -> tuple[np.ndarray, np.ndarray]:
     """Per-model log-likelihood of each point (M, n) and responsibilities (C, n)."""
     weighted = terms @ features.T  # (C, n): log w_c N(x_i | c)
-    # Per-model log-sum-exp over its segment of components.
-    peak = np.maximum.reduceat(weighted, layout.starts, axis=0)  # (M, n)
+    # Per-model log-sum-exp over its segment of components. The peak (a maximum, exact
+    # in any order) comes from the components laid out (M, k_max, n), padding at -inf:
+    # a third of the cost of maximum.reduceat over segments.
+    padded = np.full((layout.ks.size, int(layout.ks.max()), weighted.shape[1]), -np.inf)
+    padded[layout.present] = weighted
+    peak = padded.max(axis=1)  # (M, n)
     scaled = np.exp(weighted - peak[layout.model_of])
     total = np.add.reduceat(scaled, layout.starts, axis=0)
     log_norm = peak + np.log(total)

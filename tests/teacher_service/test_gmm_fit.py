@@ -399,3 +399,37 @@ def test_again_seeds_its_live_refits_and_restores_older_states_as_they_were(prio
     expected_seed = int(copy.deepcopy(restored_live._rng).integers(2**31 - 1))
     drive(restored, ToyStudent(LOW, HIGH, seed=0), 250)
     assert [(job.seed, job.legacy) for job in jobs] == [(expected_seed, True)]
+
+
+def test_one_shared_seeding_stream_draws_what_one_stream_per_model_draws() -> None:
+    """Every model's RandomState(seed) makes the same calls, so one stream serves them
+    all: the first centre and each model's uniforms are what a stream of its own drew
+    (scikit-learn's per-k ``choice`` then ``uniform(size=(k - 1, trials))``)."""
+    from teacher_service.teachers.gmm_fit import _seeding_draws
+
+    ks = np.arange(1, 12)
+    trials = [2 + int(np.log(k)) for k in ks]
+    for seed, n in [(0, 250), (12345, 40), (2**32 - 1, 11)]:
+        first, uniforms = _seeding_draws(n, ks, trials, seed, legacy=False)
+        for m, k in enumerate(ks):
+            own = np.random.RandomState(seed)
+            assert first[m] == own.choice(n, p=np.ones(n) / n)
+            draws = own.uniform(size=(k - 1, trials[m]))
+            assert np.array_equal(uniforms[m, : k - 1, : trials[m]], draws)
+
+
+def test_the_e_step_peak_is_the_segment_maximum_bit_for_bit() -> None:
+    from teacher_service.teachers.gmm_fit import _e_step, _Layout
+
+    rng = np.random.default_rng(3)
+    layout = _Layout.of(range(2, 11))
+    for _ in range(20):
+        features = rng.normal(size=(250, 13))
+        terms = rng.normal(size=(layout.model_of.size, 13))
+        log_norm, resp = _e_step(features, terms, layout)
+        weighted = terms @ features.T
+        peak = np.maximum.reduceat(weighted, layout.starts, axis=0)
+        scaled = np.exp(weighted - peak[layout.model_of])
+        total = np.add.reduceat(scaled, layout.starts, axis=0)
+        assert np.array_equal(log_norm, peak + np.log(total))
+        assert np.array_equal(resp, scaled / total[layout.model_of])
