@@ -56,17 +56,14 @@ import os
 import threading
 from collections.abc import Callable
 from dataclasses import dataclass
-from typing import TYPE_CHECKING, Any, NoReturn
+from typing import Any, NoReturn
 
+import gymnasium as gym
 import numpy as np
 
+from student_worker.wrappers import ApplyTask, CurriculumConfigError, CurriculumWrapper
 from teacher_service.client import EpisodeStream, TeacherClient, ValuesNeededError
 from teacher_service.client.retry import Backoff, retry
-
-if TYPE_CHECKING:
-    import gymnasium as gym
-
-    from student_worker.wrappers import ApplyTask, CurriculumWrapper
 
 __all__ = ["EpisodeBatch"]
 
@@ -139,8 +136,6 @@ class EpisodeBatch:
         self._lock = threading.Lock()
 
     def __reduce__(self) -> NoReturn:
-        from student_worker.wrappers import CurriculumConfigError
-
         raise CurriculumConfigError(
             f"{self._where()} cannot be pickled or copied: its sub-envs must share one "
             "process (gym.vector.SyncVectorEnv); in an AsyncVectorEnv give each sub-env "
@@ -155,8 +150,6 @@ class EpisodeBatch:
 
     def _check_process(self) -> None:
         if os.getpid() != self.pid:
-            from student_worker.wrappers import CurriculumConfigError
-
             raise CurriculumConfigError(
                 f"{self._where()} was made in process {self.pid} and is used in process "
                 f"{os.getpid()} (a forked AsyncVectorEnv?): its sub-envs must share its "
@@ -173,8 +166,6 @@ class EpisodeBatch:
         value_fn: Callable[[Any], Any] | None = None,
     ) -> CurriculumWrapper:
         """``env`` as a sub-env of this batch: a :class:`CurriculumWrapper` of its student."""
-        from student_worker.wrappers import CurriculumWrapper
-
         return CurriculumWrapper(
             env,
             self.client,
@@ -193,8 +184,6 @@ class EpisodeBatch:
 
     def _check_member(self, wrapper: CurriculumWrapper, client: TeacherClient | str) -> None:
         """Whether ``wrapper`` (its constructor's arguments) may join the batch."""
-        from student_worker.wrappers import CurriculumConfigError
-
         self._check_process()
         if (wrapper.classroom_id, wrapper.student_id) != (self.classroom_id, self.student_id):
             raise CurriculumConfigError(
@@ -264,8 +253,6 @@ class EpisodeBatch:
         """Send every waiting episode in one message and give each waiting sub-env its next
         task; the number sent (0 when none waited). A sub-env's ``reset`` calls it when
         its own episode waits; call it yourself to send earlier."""
-        from student_worker.wrappers import CurriculumConfigError
-
         self._check_process()
         with self._lock:
             batch = list(self._pending)

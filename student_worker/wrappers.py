@@ -70,7 +70,7 @@ from __future__ import annotations
 
 import os
 from collections.abc import Callable, Mapping
-from typing import TYPE_CHECKING, Any, SupportsFloat
+from typing import Any, Protocol, SupportsFloat
 
 import gymnasium as gym
 import numpy as np
@@ -80,10 +80,7 @@ from teacher_service.client.retry import Backoff, retry
 from teacher_service.errors import NotFoundError
 from teacher_service.models import IssuedTask
 
-if TYPE_CHECKING:
-    from student_worker.episode_batch import EpisodeBatch
-
-__all__ = ["ApplyTask", "CurriculumConfigError", "CurriculumWrapper"]
+__all__ = ["ApplyTask", "CurriculumConfigError", "CurriculumWrapper", "EpisodeSender"]
 
 ApplyTask = Callable[[gym.Env[Any, Any], dict[str, float]], Mapping[str, Any] | None]
 """``apply_task(env, values) -> options``: how a task reaches the env."""
@@ -91,6 +88,33 @@ ApplyTask = Callable[[gym.Env[Any, Any], dict[str, float]], Mapping[str, Any] | 
 
 class CurriculumConfigError(ValueError):
     """The wrapper cannot work as configured (the message says what to change)."""
+
+
+class EpisodeSender(Protocol):
+    """What a wrapper with ``batch=`` asks of its batch
+    (:class:`student_worker.episode_batch.EpisodeBatch`, which depends on this module, not
+    the other way round)."""
+
+    client: TeacherClient
+    value_fn: Callable[[Any], Any] | None
+
+    def _check_member(self, wrapper: CurriculumWrapper, client: TeacherClient | str) -> None: ...
+
+    def _join(self, wrapper: CurriculumWrapper) -> None: ...
+
+    def _add(
+        self,
+        wrapper: CurriculumWrapper,
+        task_id: str,
+        reward: float,
+        steps: int,
+        initial_observation: np.ndarray | None,
+        success: bool | None,
+    ) -> None: ...
+
+    def send(self) -> int: ...
+
+    def _leave(self, wrapper: CurriculumWrapper) -> None: ...
 
 
 class CurriculumWrapper(gym.Wrapper[Any, Any, Any, Any]):
@@ -137,7 +161,7 @@ class CurriculumWrapper(gym.Wrapper[Any, Any, Any, Any]):
         reconnect_timeout_s: float = 120.0,
         prefetch: bool = True,
         value_fn: Callable[[Any], Any] | None = None,
-        batch: EpisodeBatch | None = None,
+        batch: EpisodeSender | None = None,
     ) -> None:
         super().__init__(env)
         self.batch = batch
