@@ -3,11 +3,14 @@
     classroom serve --db classroom.db &
     python examples/vector_env_loop.py --num-envs 4 --steps 200000            # one student
     python examples/vector_env_loop.py --num-envs 4 --student-each --async     # 4 processes
+    python examples/vector_env_loop.py --num-envs 8 --batch      # one message per vector step
 
 Each sub-env is a ``CurriculumWrapper`` holding its own connection (with ``--async``, in its
 own process). By default they share one student, which then has one task outstanding per
 sub-env; ``--student-each`` gives every sub-env a student of its own. A thread watches the
-first student's curriculum and prints each refit as the server pushes it.
+first student's curriculum and prints each refit as the server pushes it. ``--batch``
+(one shared student, ``SyncVectorEnv``): the sub-envs share an ``EpisodeBatch``, which sends
+the episodes that end in the same vector step as one message.
 
 The agent here acts at random, to keep the loop plain: the two lines marked ``agent``
 are where CleanRL's SAC or PPO would act and learn. The loop itself is the real one
@@ -53,6 +56,9 @@ def main(argv: list[str] | None = None) -> dict[str, Any]:
     parser.add_argument("--max-episode-steps", type=int, default=2000)
     parser.add_argument("--async", dest="use_async", action="store_true")
     parser.add_argument("--student-each", action="store_true")
+    parser.add_argument(
+        "--batch", action="store_true", help="send the episodes of one step as one message"
+    )
     parser.add_argument("--json", help="write the episode counts and curriculum versions here")
     args = parser.parse_args(argv)
 
@@ -90,16 +96,33 @@ def main(argv: list[str] | None = None) -> dict[str, Any]:
     watcher = threading.Thread(target=watch, daemon=True)
     watcher.start()
 
-    fns = [
-        functools.partial(
-            make_env,
-            args.address,
-            args.classroom,
-            students[i % len(students)],
-            args.max_episode_steps,
+    if args.batch and (args.use_async or args.student_each):
+        parser.error(
+            "--batch needs one shared student in one process (not --async, --student-each)"
         )
-        for i in range(args.num_envs)
-    ]
+    batch = None
+    if args.batch:
+        import student_worker.envs  # noqa: F401  (registers StumpTracks-v0)
+        from student_worker.episode_batch import EpisodeBatch
+
+        batch = EpisodeBatch(client, args.classroom, students[0])
+
+        def batched_env(batch: EpisodeBatch = batch) -> Any:
+            env = gym.make("StumpTracks-v0", max_episode_steps=args.max_episode_steps)
+            return batch.wrap(env)
+
+        fns = [batched_env] * args.num_envs
+    else:
+        fns = [
+            functools.partial(
+                make_env,
+                args.address,
+                args.classroom,
+                students[i % len(students)],
+                args.max_episode_steps,
+            )
+            for i in range(args.num_envs)
+        ]
     # spawn: forking a process whose gRPC threads are running is unsafe.
     envs = (
         gym.vector.AsyncVectorEnv(fns, context="spawn")
@@ -138,6 +161,9 @@ def main(argv: list[str] | None = None) -> dict[str, Any]:
     while (not versions or versions[-1] < final) and time.monotonic() < deadline:
         time.sleep(0.05)
     counts = {"loop_episodes": episodes, "teacher_episodes": taught, "versions": versions}
+    if batch is not None:
+        counts["messages"] = batch.messages
+        print(f"{batch.reported} episodes in {batch.messages} messages (at most {batch.largest})")
     client.close()
     watcher.join(10)
     if args.json:

@@ -70,13 +70,15 @@ def test_the_curriculum_can_be_read_after_training(
 
 
 @pytest.mark.parametrize(
-    "mode", [("--student-each", "--async"), ()], ids=["async-a-student-each", "sync-shared"]
+    "mode",
+    [("--student-each", "--async"), (), ("--batch",)],
+    ids=["async-a-student-each", "sync-shared", "sync-batched"],
 )
 def test_a_vector_env_loop_counts_every_episode_once(
     service: Serve, tmp_path: Path, mode: tuple[str, ...]
 ) -> None:
     out = tmp_path / "counts.json"
-    student = "vector-each" if mode else "vector-shared"
+    student = {(): "vector-shared", ("--batch",): "vector-batched"}.get(mode, "vector-each")
     example(
         "vector_env_loop.py",
         *("--address", service.address, "--student", student, "--num-envs", "2"),
@@ -89,6 +91,8 @@ def test_a_vector_env_loop_counts_every_episode_once(
     assert counts["loop_episodes"] == counts["teacher_episodes"] >= 2 * 11
     # The watcher saw the first student's curriculum change while the loop ran.
     assert counts["versions"][0] == 0 and counts["versions"][-1] >= 1
+    if mode == ("--batch",):  # both sub-envs end together (same TimeLimit): one message
+        assert counts["messages"] * 2 == counts["teacher_episodes"]
 
 
 def test_sb3_sac_answers_a_self_paced_teacher_with_its_critics(
