@@ -356,18 +356,16 @@ class TeacherServicer:
             response.value_request.CopyFrom(convert.value_request_to_proto(wanted))
             if not several:  # the one result needs its values first: nothing else
                 return response
-        tasks = []
         for ack in applied:
             nxt = ack.next or await self.registry.sample_task(classroom_id, student_id)
-            tasks.append(convert.task_to_proto(nxt))
+            # Filled in place: no Task message built and then copied in.
+            task = response.answers.add(duplicate=ack.duplicate).task if several else response.task
+            task.task_id = nxt.task_id
+            task.values.extend(nxt.values.tolist())
         if applied:
             response.episodes = applied[-1].episodes
             response.curriculum_changed = any(ack.curriculum_changed for ack in applied)
-        if several:
-            for task, ack in zip(tasks, applied, strict=True):
-                response.answers.add(task=task, duplicate=ack.duplicate)
-        else:
-            response.task.CopyFrom(tasks[0])
+        if not several:
             response.duplicate = last.duplicate
         return response
 
