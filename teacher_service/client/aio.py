@@ -39,7 +39,7 @@ import numpy as np
 from grpc_health.v1 import health_pb2, health_pb2_grpc
 
 from teacher_service import convert
-from teacher_service.api import SERVICE_NAME
+from teacher_service.api import MAX_RESULTS_PER_MESSAGE, SERVICE_NAME
 from teacher_service.api import teacher_pb2 as pb
 from teacher_service.api import teacher_pb2_grpc as pb_grpc
 from teacher_service.client import calls
@@ -580,8 +580,11 @@ class AsyncEpisodeStream:
         order: applied exactly as the same reports sent one by one with :meth:`report`,
         in one durable step of the service. The other arguments are per episode, as
         :meth:`report`'s; a value request is answered on the stream (by :attr:`value_fn`)
-        and the episodes after the one that needed it are sent again with it. A break
-        reopens the stream and sends the episodes not yet answered."""
+        and the episodes from the one that needed it on are sent again, it with its
+        values. More than the server's 1,024 per message go as several messages. A break
+        reopens the stream and sends the episodes not yet answered. A refused episode (a
+        task never issued, or expired) raises; the episodes before it were applied, and
+        sending them again returns their next tasks (as duplicates)."""
         count = len(task_ids)
         if len(rewards) != count or any(
             column is not None and len(column) != count
@@ -602,17 +605,27 @@ class AsyncEpisodeStream:
         answered: list[pb.EpisodeAnswer] = []
 
         async def step() -> pb.RunEpisodesResponse:
+            """Send what is not answered yet until all of it is (the server answers the
+            results before one that needs values, then that one's value request alone)."""
             if self._call is None:
                 await self._open(first_task=False)
             pending, asked = results[len(answered) :], 0
             while True:
-                batch = pb.EpisodeResults(results=pending)
+                # At most MAX_RESULTS_PER_MESSAGE a message: the server's bound.
+                batch = pb.EpisodeResults(results=pending[:MAX_RESULTS_PER_MESSAGE])
                 response = await self._exchange(pb.RunEpisodesRequest(results=batch))
                 answered.extend(response.answers)
                 pending = pending[len(response.answers) :]
-                if not response.HasField("value_request"):
+                if not pending:
                     return response
-                asked = 1 if response.answers else asked + 1
+                if not response.HasField("value_request"):
+                    if not response.answers:
+                        raise _StreamBroke(
+                            grpc.StatusCode.INTERNAL, "the service answered no result"
+                        )
+                    asked = 0
+                    continue
+                asked += 1
                 if asked > calls.MAX_VALUE_ROUNDS:
                     self.close()
                     raise calls.values_asked_too_often(calls.MAX_VALUE_ROUNDS)

@@ -466,6 +466,7 @@ class Registry:
         student_id: str,
         reports: Sequence[EpisodeReport],
         next_task: bool = False,
+        reissue: bool = False,
     ) -> list[ReportAck]:
         """Apply several episodes of one student in their order, in one durable write
         (see :meth:`Episodes.report_episodes`): one ack per report applied."""
@@ -473,7 +474,7 @@ class Registry:
         student = self._loaded(classroom_id, student_id) or await self.student(
             classroom_id, student_id
         )
-        return await self.episodes.report_episodes(student, reports, next_task)
+        return await self.episodes.report_episodes(student, reports, next_task, reissue)
 
     def check_student(self, classroom_id: str, student_id: str) -> None:
         """Raise as a request for this student would if it does not exist (or the

@@ -99,17 +99,24 @@ class Episodes:
         return ack
 
     async def report_episodes(
-        self, student: Student, reports: Sequence[EpisodeReport], next_task: bool = False
+        self,
+        student: Student,
+        reports: Sequence[EpisodeReport],
+        next_task: bool = False,
+        reissue: bool = False,
     ) -> list[ReportAck]:
         """Apply several episodes of one student in their order, exactly as one
         :meth:`report_episode` each, in one turn and one durable write: the acks, one per
-        report applied (or acknowledged as a duplicate).
+        report applied (or acknowledged as a duplicate), in order.
 
-        A report that needs value estimates first ends the list: its ack carries the
-        :class:`ValueRequest`, and the reports after it are not looked at (send them again,
-        it first with its answer). Ids and rewards are checked before anything is applied;
-        a report refused later (a task never issued, or expired) raises once the reports
-        before it are durable, which are applied.
+        A report that needs value estimates first ends the list: if reports came before
+        it, their acks are returned (send the rest again); if it is the first, its ack
+        alone, carrying the :class:`ValueRequest` (nothing applied). Ids and rewards are
+        checked before anything is applied; a report refused later (a task never issued,
+        or expired) raises once the reports before it are durable, which are applied.
+        ``reissue`` (an episode stream, where every report gets a task to run): a
+        duplicate whose next task is no longer outstanding gets a new one, issued in its
+        place in the order of the reports.
         """
         key, classroom_id = student.key, student.classroom.classroom_id
         checked = [
@@ -126,10 +133,14 @@ class Episodes:
             self.check_alive(student)
             try:
                 for report, (n, reward) in zip(reports, checked, strict=True):
-                    ack = await self._report(student, report, n, reward, next_task, ops)
-                    acks.append(ack)
+                    ack = await self._report(student, report, n, reward, next_task, ops, reissue)
                     if ack.value_request is not None:
+                        # Alone, as for a single report: the acks so far go first, and the
+                        # rest is sent again (it first, with its values).
+                        if not acks:
+                            acks.append(ack)
                         break
+                    acks.append(ack)
             except Exception as error:
                 refused = error
             finally:
@@ -149,6 +160,7 @@ class Episodes:
         reward: float,
         next_task: bool,
         ops: list[Op],
+        reissue: bool,
     ) -> ReportAck:
         """(Turn held.) Apply one checked report, adding the events to log to ``ops``."""
         task_id = report.task_id
@@ -172,6 +184,11 @@ class Episodes:
             if next_task and answered is not None and answered in student.outstanding:
                 values = student.outstanding[answered].copy()
                 nxt = IssuedTask(student.task_id_of(answered), values)
+            elif next_task and reissue:
+                # Its next task has been reported (or expired) since: a new one, issued
+                # here, in order, as a stream answering this message alone would.
+                nxt, issue_op = await self._issue(student)
+                ops.append(issue_op)
             return ReportAck(True, student.teacher.episodes, False, nxt)
         if report.task is not None:
             issued = student.outstanding[n]
@@ -186,9 +203,7 @@ class Episodes:
             # Only the trainer's success matters to it (logged with the report).
             if episode.success is not None:
                 data = EpisodeData(success=episode.success)
-        ack, applied = await self._apply(student, n, reward, next_task, data)
-        ops.extend(applied)
-        return ack
+        return await self._apply(student, n, reward, next_task, data, ops)
 
     def _values(
         self,
@@ -219,23 +234,32 @@ class Episodes:
         n: int,
         reward: float,
         next_task: bool,
-        episode: EpisodeData | None = None,
-    ) -> tuple[ReportAck, list[Op]]:
-        """(Turn held.) Apply the report of task ``n``; the ack and the events to log."""
+        episode: EpisodeData | None,
+        ops: list[Op],
+    ) -> ReportAck:
+        """(Turn held.) Apply the report of task ``n``; the ack. Each event to log joins
+        ``ops`` as soon as memory has changed, so that a later step that fails (the next
+        task's draw, a snapshot's encoding) cannot leave memory ahead of the log: the
+        caller queues ``ops`` whatever happens."""
         answer = student.next_n if next_task else None
         if student.teacher.next_update_refits():
             changed, op = await self._off_loop(student.apply_report, n, reward, answer, episode)
         else:
             changed, op = student.apply_report(n, reward, answer, episode)
-        ops = [op]
+        at = len(ops)
+        ops.append(op)
         if episode is not None:
             ops.append(student.report_data_op(episode))
         nxt = None
         if answer is not None:
-            nxt, issue_op = await self._issue(student)
+            try:
+                nxt, issue_op = await self._issue(student)
+            except BaseException:
+                ops[at] = Store.without_next_task(op)  # no task was issued with it
+                raise
             # One event row for the report and its next task (the episode data's row,
             # keyed by the report's seq, may sit between them: rows are keyed, not ordered).
-            ops[0:1] = Store.ops_report_and_issue(op, issue_op)
+            ops[at : at + 1] = Store.ops_report_and_issue(op, issue_op)
             student.answers.remember(n, answer)
         snapshot_now = changed and student.teacher.snapshot_on_change
         if snapshot_now or student.since_snapshot >= self.limits.snapshot_every:
@@ -247,7 +271,7 @@ class Episodes:
             student.watchers.notify(lambda limit: student.view(limit, kept))
         if student.watchers.listening:  # a dashboard page shows this student
             student.watchers.reported()
-        return ReportAck(False, student.teacher.episodes, changed, nxt), ops
+        return ReportAck(False, student.teacher.episodes, changed, nxt)
 
     async def _issue(self, student: Student, request_id: str = "") -> tuple[IssuedTask, Op]:
         """(Turn held.) :meth:`Student.issue`, off the loop when the draw first trains the

@@ -15,7 +15,7 @@ What is stored (schema version 7):
   count it was taken at in ``task_n``, the returns in ``task``, its kind in
   ``next_n``). ``sample_task`` advances the teacher's RNG, so a restart must re-issue
   in order: replay calls ``sample_task`` for each issue (and checks it reproduces the
-  logged task), ``update`` for each report, and records each assessment (a pre-test may
+  logged task), ``learn_issued`` for each report, and records each assessment (a pre-test may
   switch the teacher).
 - ``report_data``: for a student whose teacher learns from value estimates
   (``Teacher.needs_values``: Self-Paced), each report event's episode data: its steps,
@@ -664,6 +664,12 @@ class Store:
     ) -> Op:
         blob = task.astype(np.float64).tobytes()
         return (_INSERT_EVENT, (key, seq, REPORT, task_n, blob, reward, next_n, None))
+
+    @staticmethod
+    def without_next_task(report: Op) -> Op:
+        """A report event (:meth:`op_report`) that names no next task."""
+        sql, row = report
+        return (sql, (*row[:6], None, None))
 
     @staticmethod
     def ops_report_and_issue(report: Op, issue: Op) -> list[Op]:

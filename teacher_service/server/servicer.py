@@ -25,6 +25,7 @@ from collections.abc import AsyncIterator, Awaitable, Callable
 from typing import Any, TypeVar
 
 from teacher_service import convert
+from teacher_service.api import MAX_RESULTS_PER_MESSAGE
 from teacher_service.api import teacher_pb2 as pb
 from teacher_service.errors import DeadlineExceededError, ResourceExhaustedError, UnavailableError
 from teacher_service.models import EpisodeReport, ReportAck
@@ -43,9 +44,6 @@ DEFAULT_DRAIN_S = 1.0
 end in answer to it (see :meth:`TeacherServicer._idle`); at most the grace period."""
 
 SHUTTING_DOWN = "the teacher service is shutting down"
-
-MAX_RESULTS_PER_MESSAGE = 1024
-"""Results one EpisodeResults message may hold (a vector environment's copies)."""
 
 _POOL_PAGE_HEADROOM_BYTES = 1024
 """What a Pool page leaves of the message limit for its other fields (ids, next_start)."""
@@ -328,8 +326,10 @@ class TeacherServicer:
                     reports = self._reports(request.results)
                 else:
                     raise ValueError("RunEpisodes takes one 'open' message, then only results")
-                acks = await registry.report_episodes(classroom_id, student_id, reports, True)
-                yield await self._answer(classroom_id, student_id, acks, kind == "results")
+                acks = await registry.report_episodes(
+                    classroom_id, student_id, reports, next_task=True, reissue=True
+                )
+                yield _answer(acks, several=kind == "results")
         finally:
             slot.release()
 
@@ -341,33 +341,6 @@ class TeacherServicer:
                 f"got {count:,}"
             )
         return [self._report(result) for result in message.results]
-
-    async def _answer(
-        self, classroom_id: str, student_id: str, acks: list[ReportAck], several: bool
-    ) -> pb.RunEpisodesResponse:
-        """The stream's response to the acks of one message: the next task of each report
-        applied (a duplicate whose answer is no longer outstanding still gets a task to
-        run), or the value request of the report that needs values first."""
-        last = acks[-1]
-        wanted = last.value_request
-        applied = acks[:-1] if wanted is not None else acks
-        response = pb.RunEpisodesResponse()
-        if wanted is not None:
-            response.value_request.CopyFrom(convert.value_request_to_proto(wanted))
-            if not several:  # the one result needs its values first: nothing else
-                return response
-        for ack in applied:
-            nxt = ack.next or await self.registry.sample_task(classroom_id, student_id)
-            # Filled in place: no Task message built and then copied in.
-            task = response.answers.add(duplicate=ack.duplicate).task if several else response.task
-            task.task_id = nxt.task_id
-            task.values.extend(nxt.values.tolist())
-        if applied:
-            response.episodes = applied[-1].episodes
-            response.curriculum_changed = any(ack.curriculum_changed for ack in applied)
-        if not several:
-            response.duplicate = last.duplicate
-        return response
 
     async def _idle(
         self,
@@ -436,3 +409,26 @@ class TeacherServicer:
             end = now + self.drain_s if client_writes else now
             when = scope.when()
             scope.reschedule(end if when is None else min(when, end))
+
+
+def _answer(acks: list[ReportAck], several: bool) -> pb.RunEpisodesResponse:
+    """The episode stream's response to the acks of one message: the next task of each
+    report applied, or the value request alone of the report that needs values first
+    (:meth:`Episodes.report_episodes` returns it alone)."""
+    wanted = acks[0].value_request
+    if wanted is not None:
+        return pb.RunEpisodesResponse(value_request=convert.value_request_to_proto(wanted))
+    response = pb.RunEpisodesResponse(
+        episodes=acks[-1].episodes,
+        curriculum_changed=any(ack.curriculum_changed for ack in acks),
+    )
+    for ack in acks:
+        nxt = ack.next
+        assert nxt is not None  # an episode stream's reports all get one (reissue)
+        # Filled in place: no Task message built, then copied in.
+        task = response.answers.add(duplicate=ack.duplicate).task if several else response.task
+        task.task_id = nxt.task_id
+        task.values.extend(nxt.values.tolist())
+    if not several:
+        response.duplicate = acks[0].duplicate
+    return response

@@ -19,9 +19,9 @@ import grpc
 import numpy as np
 import pytest
 
+from teacher_service.api import MAX_RESULTS_PER_MESSAGE
 from teacher_service.api import teacher_pb2 as pb
 from teacher_service.api import teacher_pb2_grpc as pb_grpc
-from teacher_service.server.servicer import MAX_RESULTS_PER_MESSAGE
 from teacher_service.testing import running_service
 from tests.teacher_service.conftest import same_state
 
@@ -96,19 +96,21 @@ def send_one_by_one(stream: RawStream, results: list[pb.EpisodeResult]) -> list[
 
 
 def send_as_batch(stream: RawStream, results: list[pb.EpisodeResult]) -> list[pb.Task]:
-    """The results as EpisodeResults messages (the rest sent again after a value request,
-    the first of it with its values): the next tasks."""
+    """The results as EpisodeResults messages, as the proto says to: the answers cover a
+    prefix of what was sent (all of it, or the results before one that needs values); a
+    value request comes alone, and the rest is sent again, its first with its values."""
     tasks: list[pb.Task] = []
     pending = list(results)
     while pending:
         response = stream.send(pb.RunEpisodesRequest(results=pb.EpisodeResults(results=pending)))
         assert not response.HasField("task")
+        if response.HasField("value_request"):
+            assert not response.answers and response.episodes == 0  # alone
+            pending[0] = with_values(pending[0], response.value_request)
+            continue
+        assert 0 < len(response.answers) <= len(pending)
         tasks.extend(answer.task for answer in response.answers)
         pending = pending[len(response.answers) :]
-        if response.HasField("value_request"):
-            pending[0] = with_values(pending[0], response.value_request)
-        else:
-            assert not pending
     return tasks
 
 
@@ -327,3 +329,37 @@ def test_report_many_rides_out_a_server_restart(tmp_path: Path) -> None:
     finally:
         client.close()
         server.kill9()
+
+
+def test_a_duplicate_whose_next_task_is_gone_gets_a_new_one_in_order(
+    served: tuple[Any, Any, Path],
+) -> None:
+    """A batch re-sending an episode whose answer has since been reported gets a new
+    task for it, drawn in its place in the batch: the tasks one message each would give."""
+    stub, client, _ = served
+    tasks = {}
+    for student, send in [("one", send_one_by_one), ("many", send_as_batch)]:
+        add_student(client, student, "alp-gmm", FAST_ALP_GMM)
+        stream = RawStream(stub, student)
+        first = stream.first.task
+        (second,) = send_one_by_one(stream, [result_of(first)])
+        (third,) = send_one_by_one(stream, [result_of(second)])  # first's answer, reported
+        again = send(stream, [result_of(first), result_of(third)])
+        stream.close()
+        tasks[student] = [list(t.values) for t in again]
+        assert len({t.task_id for t in again}) == 2
+    assert tasks["one"] == tasks["many"]
+
+
+def test_report_many_splits_more_episodes_than_one_message_holds(tmp_path: Path) -> None:
+    from teacher_service.registry import Limits
+
+    limits = Limits(max_outstanding_tasks=4 * MAX_RESULTS_PER_MESSAGE)
+    with running_service(str(tmp_path / "many.db"), limits=limits) as (_server, client):
+        client.create_classroom(ROOM, [0, 0], [3, 6], reward_range=(0.0, 1.0))
+        client.add_student(ROOM, "s", "random", seed=1)
+        count = MAX_RESULTS_PER_MESSAGE + 100
+        held = [client.sample_task(ROOM, "s") for _ in range(count)]
+        with client.episodes(ROOM, "s") as stream:
+            nxt = stream.report_many([t.task_id for t in held], [0.5] * count)
+        assert len(nxt) == count == client.get_student(ROOM, "s").episodes

@@ -715,3 +715,36 @@ def test_a_schema_6_database_with_two_rows_per_report_continues_exactly(
     assert_same_curricula(restarted, reference)
     restarted.close()
     reference.close()
+
+
+def test_a_step_that_fails_after_a_report_applied_still_logs_the_report(
+    tmp_path: Path, monkeypatch: pytest.MonkeyPatch
+) -> None:
+    """Memory is never ahead of the log: when the next task's draw fails after the report
+    was applied, the report is logged (naming no next task) before the error comes back,
+    and a restart continues from it."""
+    from teacher_service.registry.student import Student
+
+    db = str(tmp_path / "fails.db")
+    registry = BlockingRegistry(Store(db))
+    registry.create_classroom(SPEC)
+    registry.add_student("room", "s", TeacherSpec("random", 1))
+    task = registry.sample_task("room", "s")
+    issue = Student.issue
+
+    def broken(self: Student, request_id: str = "") -> Any:
+        raise RuntimeError("the draw failed")
+
+    monkeypatch.setattr(Student, "issue", broken)
+    with pytest.raises(RuntimeError, match="the draw failed"):
+        registry.report_episode("room", "s", task.task_id, 0.5, None, True)
+    monkeypatch.setattr(Student, "issue", issue)
+    after = registry.sample_task("room", "s")
+    registry.close()
+    restarted = BlockingRegistry(Store(db))
+    assert restarted.get_student("room", "s").episodes == 1
+    retry = restarted.report_episode("room", "s", task.task_id, 0.5, None, True)
+    assert retry.duplicate and retry.next is None  # no task was issued with it
+    restarted.report_episode("room", "s", after.task_id, 0.25)
+    assert restarted.get_student("room", "s").episodes == 2
+    restarted.close()
