@@ -1441,10 +1441,21 @@ class RunEpisodesRequest(_message.Message):
     @_builtins.property
     def results(self) -> Global___EpisodeResults:
         """Several episodes of the student at once, where the worker has them together (the
-        copies of a vector environment that ended in the same step). Applied in their
-        order, exactly as the same results sent one message each, and acknowledged
-        together once all of them are durable: one response, whose `answers` holds one
-        next task per result. 1 to 1,024 results.
+        copies of a vector environment that ended in the same step): 1 to 1,024 results
+        (INVALID_ARGUMENT otherwise). Applied in their order, exactly as the same results
+        sent one message each (the same tasks drawn, in the same order), in one durable
+        step, and acknowledged once all that was applied is durable: one response, whose
+        `answers` holds one next task per result answered. The answers cover the results
+        in order, up to all of them: when one needs the student's value estimates, the
+        results before it are answered and the rest must be sent again (the next response
+        is then that result's value request, alone). Every result's task_id and reward are
+        checked first: a malformed id or a reward that is not finite refuses the whole
+        message, nothing applied. A result refused once applying has begun (a task never
+        issued: NOT_FOUND; expired: FAILED_PRECONDITION) ends the stream with that status
+        after the results before it are durable; sending those again (on a new stream)
+        answers them as duplicates, with their next tasks. A task_id repeated in one
+        message is applied once; its later entries are duplicates. A server older than
+        this field refuses it with INVALID_ARGUMENT: send one result per message there.
         """
 
     def __init__(
@@ -1539,12 +1550,12 @@ class RunEpisodesResponse(_message.Message):
 
     @_builtins.property
     def answers(self) -> _containers.RepeatedCompositeFieldContainer[Global___EpisodeAnswer]:
-        """For an EpisodeResults message: one answer per result applied, in their order (task
-        above is then unset); episodes is the count after the last of them, and
-        curriculum_changed is true when any of them changed the curriculum. When one of the
-        results needs the student's value estimates, the results before it are applied and
-        answered here, value_request is set for it, and the stream's next message is an
-        EpisodeResults of the rest: that result first, with its values.
+        """For an EpisodeResults message: one answer per result answered, in their order, the
+        first ones of the message (all of them, or those before the one that needs value
+        estimates: send the rest again). task above is then unset; episodes is the count
+        after the last of them, and curriculum_changed is true when any of them changed the
+        curriculum. A value request (above) comes alone, with no answers, as for a single
+        result: its result was not applied; send the rest again, it first, with its values.
         """
 
     def __init__(
