@@ -54,6 +54,7 @@ from __future__ import annotations
 
 import os
 import threading
+import warnings
 from collections.abc import Callable
 from dataclasses import dataclass
 from typing import Any, NoReturn
@@ -61,9 +62,17 @@ from typing import Any, NoReturn
 import gymnasium as gym
 import numpy as np
 
-from student_worker.wrappers import ApplyTask, CurriculumConfigError, CurriculumWrapper
-from teacher_service.client import EpisodeStream, TeacherClient, ValuesNeededError
-from teacher_service.client.retry import Backoff, retry
+from student_worker.wrappers import (
+    ApplyTask,
+    CurriculumConfigError,
+    CurriculumWrapper,
+    reconnect_backoff,
+    values_named,
+)
+from teacher_service.client import EpisodeStream, TeacherClient
+from teacher_service.client.retry import retry
+from teacher_service.errors import FailedPreconditionError, NotFoundError
+from teacher_service.models import IssuedTask
 
 __all__ = ["EpisodeBatch"]
 
@@ -115,10 +124,7 @@ class EpisodeBatch:
         self.value_fn = value_fn
         self.stream_timeout = stream_timeout
         self.reconnect_timeout_s = reconnect_timeout_s
-        # As the wrappers': sub-envs of other batches that lost the server retry apart.
-        self.backoff = Backoff(
-            initial_s=0.1, max_s=2.0, attempts=None, deadline_s=reconnect_timeout_s, jitter=0.5
-        )
+        self.backoff = reconnect_backoff(reconnect_timeout_s)
         self.messages = 0
         """Batches sent: one ``EpisodeResults`` message each (a value request's answer or
         a reconnect sends it, or its rest, again: not counted)."""
@@ -226,9 +232,19 @@ class EpisodeBatch:
             )
 
     def _leave(self, wrapper: CurriculumWrapper) -> None:
-        """``wrapper`` closes: send what waits; the last one out closes the batch."""
+        """``wrapper`` closes: send what waits; the last one out closes the batch. A send
+        that fails (the service away past ``reconnect_timeout_s``) is a warning here, not
+        an error, so that a vector env's ``close`` closes every sub-env; the episodes it
+        could not send stay pending (``batch.send()`` tries again)."""
         try:
             self.send()
+        except Exception as error:
+            warnings.warn(
+                f"{self._where()}: {self.pending} ended episode(s) could not be sent at "
+                f"close ({error}); batch.send() tries again",
+                RuntimeWarning,
+                stacklevel=3,
+            )
         finally:
             with self._lock:
                 if wrapper in self._members:
@@ -252,7 +268,13 @@ class EpisodeBatch:
     def send(self) -> int:
         """Send every waiting episode in one message and give each waiting sub-env its next
         task; the number sent (0 when none waited). A sub-env's ``reset`` calls it when
-        its own episode waits; call it yourself to send earlier."""
+        its own episode waits; call it yourself to send earlier.
+
+        An episode the service refuses (its task expired, say, when another client of the
+        student holds many tasks) does not hold up the others: the batch is sent again one
+        episode a message (those already applied come back as duplicates with their next
+        tasks), the refused one is dropped (its sub-env samples a new task at its reset,
+        as after a cut) and the first refusal is raised once the others are delivered."""
         self._check_process()
         with self._lock:
             batch = list(self._pending)
@@ -265,40 +287,56 @@ class EpisodeBatch:
                 (e.wrapper._value_estimates for e in batch if e.wrapper.value_fn is not None),
                 None,
             )
-            with_values = stream.value_fn is not None
-            try:
-                tasks = retry(
-                    lambda: stream.report_many(
-                        [e.task_id for e in batch],
-                        [e.reward for e in batch],
-                        steps=[e.steps for e in batch],
-                        initial_observations=(
-                            [e.initial_observation for e in batch] if with_values else None
-                        ),
-                        successes=[e.success for e in batch],
-                    ),
-                    self.backoff,
-                    on_retry=self._count_retry,
-                )
-            except ValuesNeededError as error:
-                raise CurriculumConfigError(f"{self._where()}: pass value_fn=: {error}") from None
-            except ValueError as error:
-                if not with_values and "initial observation" in str(error):
-                    raise CurriculumConfigError(
-                        f"{self._where()}: the student's teacher learns from value estimates "
-                        f"({error}): pass value_fn="
-                    ) from None
-                raise
+            refused: Exception | None = None
+            with values_named(self._where(), stream.value_fn is not None):
+                try:
+                    tasks: list[IssuedTask | None] = list(self._report(stream, batch))
+                except (NotFoundError, FailedPreconditionError):
+                    tasks, refused = self._one_by_one(stream, batch)
             last = stream.last
             episodes = None if last is None else int(last.episodes)
             del self._pending[: len(batch)]
             self.messages += 1
-            self.reported += len(batch)
+            self.reported += sum(task is not None for task in tasks)
             self.largest = max(self.largest, len(batch))
             self.teacher_episodes = episodes
         for entry, task in zip(batch, tasks, strict=True):
             entry.wrapper._sent(task, episodes)
+        if refused is not None:
+            raise refused
         return len(batch)
+
+    def _report(self, stream: EpisodeStream, batch: list[_Ended]) -> list[IssuedTask]:
+        """``batch`` in one message (retried while the service is away): the next tasks."""
+        with_values = stream.value_fn is not None
+        return retry(
+            lambda: stream.report_many(
+                [e.task_id for e in batch],
+                [e.reward for e in batch],
+                steps=[e.steps for e in batch],
+                initial_observations=(
+                    [e.initial_observation for e in batch] if with_values else None
+                ),
+                successes=[e.success for e in batch],
+            ),
+            self.backoff,
+            on_retry=self._count_retry,
+        )
+
+    def _one_by_one(
+        self, stream: EpisodeStream, batch: list[_Ended]
+    ) -> tuple[list[IssuedTask | None], Exception | None]:
+        """``batch`` one episode a message: the next tasks (None for a refused one) and
+        the first refusal."""
+        tasks: list[IssuedTask | None] = []
+        refused: Exception | None = None
+        for entry in batch:
+            try:
+                tasks.append(self._report(stream, [entry])[0])
+            except (NotFoundError, FailedPreconditionError) as error:
+                tasks.append(None)
+                refused = refused or error
+        return tasks, refused
 
     # -- closing -----------------------------------------------------------------------
 

@@ -69,7 +69,8 @@ refuses to be pickled or used in another (``AsyncVectorEnv``).
 from __future__ import annotations
 
 import os
-from collections.abc import Callable, Mapping
+from collections.abc import Callable, Iterator, Mapping
+from contextlib import contextmanager
 from typing import Any, Protocol, SupportsFloat
 
 import gymnasium as gym
@@ -88,6 +89,29 @@ ApplyTask = Callable[[gym.Env[Any, Any], dict[str, float]], Mapping[str, Any] | 
 
 class CurriculumConfigError(ValueError):
     """The wrapper cannot work as configured (the message says what to change)."""
+
+
+def reconnect_backoff(deadline_s: float) -> Backoff:
+    """The back-off of calls retried while the service is away, up to ``deadline_s``;
+    jittered, so that the sub-envs of a vector env that lost the server retry apart."""
+    return Backoff(initial_s=0.1, max_s=2.0, attempts=None, deadline_s=deadline_s, jitter=0.5)
+
+
+@contextmanager
+def values_named(where: str, has_value_fn: bool) -> Iterator[None]:
+    """Report errors that mean "pass ``value_fn=``" as a :class:`CurriculumConfigError`
+    that says so (the student's teacher learns from value estimates)."""
+    try:
+        yield
+    except ValuesNeededError as error:
+        raise CurriculumConfigError(f"{where}: pass value_fn=: {error}") from None
+    except ValueError as error:
+        if not has_value_fn and "initial observation" in str(error):
+            raise CurriculumConfigError(
+                f"{where}: the student's teacher learns from value estimates "
+                f"({error}): pass value_fn="
+            ) from None
+        raise
 
 
 class EpisodeSender(Protocol):
@@ -192,10 +216,7 @@ class CurriculumWrapper(gym.Wrapper[Any, Any, Any, Any]):
         else:
             self._owns_client = True
             self.client = TeacherClient(client)
-        # Jitter: the sub-envs of a vector env that lost the server together retry apart.
-        self.backoff = Backoff(
-            initial_s=0.1, max_s=2.0, attempts=None, deadline_s=reconnect_timeout_s, jitter=0.5
-        )
+        self.backoff = reconnect_backoff(reconnect_timeout_s)
         self.retries = 0
         """Calls retried because the service was away (past the channel's own retries)."""
         self.names = self._check_configuration()
@@ -317,19 +338,20 @@ class CurriculumWrapper(gym.Wrapper[Any, Any, Any, Any]):
         )
         self._ended = self._unsent = True
 
-    def _sent(self, next_task: IssuedTask, teacher_episodes: int | None) -> None:
-        """The batch sent this wrapper's episode: ``next_task`` is its next task."""
+    def _sent(self, next_task: IssuedTask | None, teacher_episodes: int | None) -> None:
+        """The batch sent this wrapper's episode: ``next_task`` is its next task (None:
+        the service refused the episode; the next reset samples a task)."""
         self._next, self._unsent = next_task, False
         if teacher_episodes is not None:
             self.teacher_episodes = teacher_episodes
-        self.reported += 1
+        self.reported += next_task is not None
 
     def _report(self, success: bool | None = None) -> None:
         task = self.task
         assert task is not None
         episode_return = self.episode_return
         value_fn = None if self.value_fn is None else self._value_estimates
-        try:
+        with values_named(self._where(), self.value_fn is not None):
             ack = self._retrying(
                 lambda: self.client.report_episode(
                     self.classroom_id,
@@ -343,15 +365,6 @@ class CurriculumWrapper(gym.Wrapper[Any, Any, Any, Any]):
                     success=success,
                 )
             )
-        except ValuesNeededError as error:
-            raise CurriculumConfigError(f"{self._where()}: pass value_fn=: {error}") from None
-        except ValueError as error:
-            if self.value_fn is None and "initial observation" in str(error):
-                raise CurriculumConfigError(
-                    f"{self._where()}: the student's teacher learns from value estimates "
-                    f"({error}): pass value_fn="
-                ) from None
-            raise
         # A duplicate can only be this wrapper's own retry after a lost answer: the server
         # answers it with the next task it issued the first time.
         self._next = ack.next
@@ -392,7 +405,7 @@ class CurriculumWrapper(gym.Wrapper[Any, Any, Any, Any]):
         waits in it (the last of its wrappers to close closes it)."""
         try:
             if self.batch is not None:
-                self.batch._leave(self)
+                self.batch._leave(self)  # warns, not raises, when it cannot send
         finally:
             super().close()
             if self._owns_client:

@@ -238,8 +238,8 @@ def test_without_value_fn_a_batch_says_what_to_pass() -> None:
                 if terminated or truncated:
                     env.reset()
         assert batch.pending == 1  # kept, not dropped: close tries again, and says so
-        with pytest.raises(CurriculumConfigError, match="value_fn"):
-            env.close()
+        with pytest.warns(RuntimeWarning, match="1 ended episode.*could not be sent.*value_fn"):
+            env.close()  # closes the env all the same: a vector env closes every sub-env
         assert batch.pending == 1 and env.reported == 0
 
 
@@ -349,3 +349,38 @@ def test_a_batch_refuses_a_misfit_wrapper_and_another_process(tmp_path: Path) ->
                 env.step(env.action_space.sample())
         batch.pid = client.pid
         env.close()
+
+
+def test_a_refused_episode_does_not_hold_up_the_others(tmp_path: Path) -> None:
+    """One sub-env's task expires (another client of the student took its slot): its
+    episode is refused and dropped, the other sub-env's goes through, and the next sends
+    are not blocked by it."""
+    from teacher_service.errors import FailedPreconditionError
+    from teacher_service.registry import Limits
+
+    limits = Limits(max_outstanding_tasks=3)
+    with running_service(str(tmp_path / "t.db"), limits=limits) as (_, client):
+        client.create_classroom("walker", LOW, HIGH, names=NAMES, reward_range=REWARDS)
+        client.add_student("walker", "s", "random", seed=1)
+        batch = EpisodeBatch(client, "walker", "s")
+        a, b = batch.wrap(walker(max_episode_steps=5)), batch.wrap(walker(max_episode_steps=5))
+        a.reset(seed=1)
+        b.reset(seed=2)
+        client.sample_task("walker", "s")  # 3 outstanding: a's, b's, this one
+        client.sample_task("walker", "s")  # a 4th: the oldest (a's) expires
+        for env in (a, b):
+            ended = False
+            while not ended:
+                _, _, terminated, truncated, _ = env.step(env.action_space.sample())
+                ended = terminated or truncated
+        assert batch.pending == 2
+        with pytest.raises(FailedPreconditionError, match="expired"):
+            a.reset()
+        assert batch.pending == 0 and batch.reported == 1
+        assert (a.reported, b.reported) == (0, 1)
+        assert client.get_student("walker", "s").episodes == 1
+        b.reset()  # its next task came with the batch: no send
+        a.reset()  # a new task, sampled: it runs again
+        assert a.task is not None and b.task is not None
+        a.close()
+        b.close()
