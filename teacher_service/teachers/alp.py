@@ -279,6 +279,11 @@ class _Grid:
         self.square_sum = 0  # sum over cells of (distinct points in it) ** 2
         for index, point in enumerate(points.tolist()):
             self.insert(tuple(point), index)
+        # Crowded: twice as crowded as built (at least _GRID_REBUILD_OCCUPANCY), so that a
+        # grid that its halvings could not thin out is not rebuilt at every insert.
+        self.rebuild_above = max(
+            _GRID_REBUILD_OCCUPANCY, 2.0 * self.square_sum / max(1, self.distinct)
+        )
 
     def insert(self, point: tuple[float, ...], index: int) -> None:
         key, inv_h, pad = 0, self.inv_h, self.max_ring  # the point's cell number
@@ -297,7 +302,7 @@ class _Grid:
         self.distinct += 1
 
     def crowded(self) -> bool:
-        return self.square_sum > _GRID_REBUILD_OCCUPANCY * self.distinct
+        return self.square_sum > self.rebuild_above * self.distinct
 
     def nearest(self, query: list[float]) -> int:
         """The index of the clear nearest point, or -1 where there is none (ties, near-ties,

@@ -175,6 +175,10 @@ class Teacher(ABC):
         report once at its edge. The task is the teacher's own draw (or the logged one a
         replay restores), so it is not validated again; episode data still is, by the
         teachers that read it (:meth:`update_episode`)."""
+        # Clipped onto the box (a copy), as update's check did: a draw may sit an ulp
+        # outside it (the legacy oracle's denormalised corner), and no teacher keeps a
+        # reference to the registry's own array.
+        task = self.space.clip(task)
         if episode is None and not self.needs_values:
             self._record(task, reward)
         else:
