@@ -19,7 +19,8 @@ Every call carries a deadline (``timeout``). Unary calls that are safe to repeat
 retried on UNAVAILABLE by gRPC itself, from the retry policy in the channel's service
 config (:mod:`teacher_service.client.channel`); the episode stream, which gRPC cannot retry
 once it has answered, reconnects through :func:`teacher_service.client.retry.retry_async`
-and re-sends its last report. Server errors come back as the domain exceptions of
+and re-sends what it had not seen answered (its last report, or the episodes of a
+``report_many`` not yet answered). Server errors come back as the domain exceptions of
 :mod:`teacher_service.errors` (``ValueError`` for INVALID_ARGUMENT).
 
 The channel is made on first use, in the event loop that uses it (grpc.aio channels
@@ -397,11 +398,14 @@ def _stream_transient(error: BaseException) -> bool:
 
 
 class AsyncEpisodeStream:
-    """One student's RunEpisodes stream: ``first()``, then ``report()`` per episode.
+    """One student's RunEpisodes stream: ``first()``, then ``report()`` per episode (or
+    ``report_many()`` for several at once).
 
     The stream lives at most ``stream_timeout`` seconds (its deadline); when it breaks
-    (UNAVAILABLE, or that deadline) :meth:`report` reopens it and re-sends the report,
-    which the server applies once and answers with the same next task.
+    (UNAVAILABLE, or that deadline) :meth:`report` reopens it and re-sends the report
+    (:meth:`report_many`: the episodes not yet answered), which the server applies once
+    and answers with the same next task. One stream serves one thread at a time (its
+    reports are one exchange after another); give each thread its own.
     """
 
     def __init__(

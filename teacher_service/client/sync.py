@@ -16,7 +16,7 @@ and has its parameters and docstring; :class:`EpisodeStream` drives an
 :class:`~teacher_service.client.aio.AsyncEpisodeStream` the same way, and
 :meth:`TeacherClient.watch_curriculum` steps through the asyncio generator. Deadlines,
 retries (unary calls by gRPC's retry policy, the episode stream by reopening it and
-re-sending its last report) and errors (the domain exceptions of
+re-sending what it had not seen answered) and errors (the domain exceptions of
 :mod:`teacher_service.errors`, ``ValueError`` for INVALID_ARGUMENT) are the asyncio
 client's.
 
@@ -228,7 +228,8 @@ class TeacherClient:
 
     A client pickles as its configuration: unpickled (in another process), it opens a
     connection of its own. Its methods are :class:`AsyncTeacherClient`'s, run to their end
-    (see the module's docstring for where); it may be used from any thread.
+    (see the module's docstring for where); it may be used from any thread (an
+    :class:`EpisodeStream`, one thread at a time).
     """
 
     def __init__(
@@ -360,11 +361,14 @@ async def _closing(stream: AsyncEpisodeStream) -> None:
 
 
 class EpisodeStream:
-    """One student's RunEpisodes stream: ``first()``, then ``report()`` per episode.
+    """One student's RunEpisodes stream: ``first()``, then ``report()`` per episode (or
+    ``report_many()`` for several at once).
 
     The stream lives at most ``stream_timeout`` seconds (its deadline); when it breaks
-    (UNAVAILABLE, or that deadline) :meth:`report` reopens it and re-sends the report,
-    which the server applies once and answers with the same next task.
+    (UNAVAILABLE, or that deadline) :meth:`report` reopens it and re-sends the report
+    (:meth:`report_many`: the episodes not yet answered), which the server applies once
+    and answers with the same next task. One stream serves one thread at a time (its
+    reports are one exchange after another); give each thread its own.
 
     It drives an :class:`~teacher_service.client.aio.AsyncEpisodeStream` on the calling
     thread's loop (see the module's docstring): in the main thread, each report runs on
