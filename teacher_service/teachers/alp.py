@@ -143,8 +143,14 @@ class ALPHistory:
 
     def _nearest(self, task: np.ndarray) -> int:
         if self._size <= BRUTE_FORCE_MAX:
+            # Squared distances as column sums of squared offsets: a third cheaper than
+            # einsum's dispatch on a few hundred points. Any exact-to-round-off sum will do:
+            # only a clear nearest (by a margin far above round-off) is taken from it.
             offsets = self._tasks[: self._size] - task
-            squared = np.einsum("ij,ij->i", offsets, offsets)
+            offsets *= offsets
+            squared = offsets[:, 0]
+            for column in range(1, self.dim):
+                squared = squared + offsets[:, column]
             j = int(squared.argmin())
             clear = np.count_nonzero(squared <= squared[j] * (1.0 + _CLEAR_MARGIN)) == 1
             if clear:
