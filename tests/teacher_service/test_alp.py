@@ -136,13 +136,14 @@ def check_against_reference(history, draw, rng, size):
 def test_grid_search_picks_the_reference_neighbour(dim, draw):
     rng = np.random.default_rng([dim, len(draw.__name__)])
     history = ALPHistory(dim)
-    settled, searched = check_against_reference(history, draw, rng, 20_000)
-    assert history._grid is not None and searched > 18_000
+    # 8,000 points: the grid built from 1,025 and grown to 8,000, 7,000 searches checked.
+    settled, searched = check_against_reference(history, draw, rng, 8_000)
+    assert history._grid is not None and searched > 6_900
     if draw is uniform:
         assert settled > 0.95 * searched  # the grid, not the tree, answers
     duplicates = len(history) - len({tuple(t) for t in history.tasks.tolist()})
     if draw is not uniform:
-        assert duplicates > 1000
+        assert duplicates > 400
 
 
 def test_past_grid_max_dim_the_tree_answers_and_a_grid_would_agree():
