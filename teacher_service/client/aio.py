@@ -32,7 +32,6 @@ from __future__ import annotations
 import asyncio
 import inspect
 from collections.abc import AsyncIterator, Awaitable, Callable, Sequence
-from pathlib import Path
 from typing import Any
 
 import grpc
@@ -44,7 +43,7 @@ from teacher_service.api import MAX_RESULTS_PER_MESSAGE, SERVICE_NAME
 from teacher_service.api import teacher_pb2 as pb
 from teacher_service.api import teacher_pb2_grpc as pb_grpc
 from teacher_service.client import calls
-from teacher_service.client.channel import ChannelConfig
+from teacher_service.client.channel import ConfiguredClient
 from teacher_service.client.retry import retry_async
 from teacher_service.errors import error_for
 from teacher_service.models import (
@@ -65,38 +64,14 @@ from teacher_service.teachers.prior import Prior
 __all__ = ["AsyncEpisodeStream", "AsyncTeacherClient"]
 
 
-class AsyncTeacherClient:
+class AsyncTeacherClient(ConfiguredClient):
     """A grpc.aio connection to one teacher service; arguments as
     :class:`~teacher_service.client.sync.TeacherClient`'s. Pickles as its configuration."""
 
-    def __init__(
-        self,
-        address: str,
-        token: str | None = None,
-        tls: bool | bytes | str | Path = False,
-        timeout: float = 10.0,
-        retries: int = 5,
-        backoff_s: float = 0.05,
-        tls_server_name: str | None = None,
-    ) -> None:
-        self.config = ChannelConfig(
-            address, token, tls, timeout, max(1, retries), backoff_s, tls_server_name
-        )
-        self.address = address
-        self.timeout = timeout
-        self.retries = self.config.retries
-        self.backoff_s = backoff_s
+    def _connections(self) -> None:
         self._channel: grpc.aio.Channel | None = None
         self._stub: Any = None
         self._health: Any = None
-
-    @classmethod
-    def from_config(cls, config: ChannelConfig) -> AsyncTeacherClient:
-        return cls(*config.arguments())
-
-    def __reduce__(self) -> tuple[Any, ...]:
-        # A gRPC channel cannot cross processes (or event loops); its configuration can.
-        return (AsyncTeacherClient.from_config, (self.config,))
 
     # -- plumbing ------------------------------------------------------------------------
 

@@ -10,7 +10,7 @@ from __future__ import annotations
 
 from dataclasses import dataclass
 from pathlib import Path
-from typing import Any
+from typing import Any, Self
 
 import grpc
 
@@ -120,3 +120,40 @@ class ChannelConfig:
         if credentials is None:
             return grpc.aio.insecure_channel(self.address, options=self.options())
         return grpc.aio.secure_channel(self.address, credentials, options=self.options())
+
+
+class ConfiguredClient:
+    """What both clients are made of: the configuration of one connection (the arguments
+    as :class:`~teacher_service.client.sync.TeacherClient` documents them), made from it
+    again in another process (a client pickles as its configuration: a gRPC channel
+    cannot cross processes, or event loops). A subclass sets up its connections in
+    :meth:`_connections` (made lazily, on first use)."""
+
+    def __init__(
+        self,
+        address: str,
+        token: str | None = None,
+        tls: bool | bytes | str | Path = False,
+        timeout: float = 10.0,
+        retries: int = 5,
+        backoff_s: float = 0.05,
+        tls_server_name: str | None = None,
+    ) -> None:
+        self.config = ChannelConfig(
+            address, token, tls, timeout, max(1, retries), backoff_s, tls_server_name
+        )
+        self.address = address
+        self.timeout = timeout
+        self.retries = self.config.retries
+        self.backoff_s = backoff_s
+        self._connections()
+
+    def _connections(self) -> None:
+        """Set up (empty) the client's connection state."""
+
+    @classmethod
+    def from_config(cls, config: ChannelConfig) -> Self:
+        return cls(*config.arguments())
+
+    def __reduce__(self) -> tuple[Any, ...]:
+        return (type(self).from_config, (self.config,))

@@ -121,13 +121,9 @@ def retry(
         try:
             return call()
         except Exception as error:
-            if not transient(error):
-                raise
-            delay = next(schedule, None)
+            delay = _delay_before_retry(error, schedule, transient, on_retry)
             if delay is None:
                 raise
-            if on_retry is not None:
-                on_retry(error, delay)
             time.sleep(delay)
 
 
@@ -143,14 +139,26 @@ async def retry_async(
         try:
             return await call()
         except Exception as error:
-            if not transient(error):
-                raise
-            delay = next(schedule, None)
+            delay = _delay_before_retry(error, schedule, transient, on_retry)
             if delay is None:
                 raise
-            if on_retry is not None:
-                on_retry(error, delay)
             await asyncio.sleep(delay)
+
+
+def _delay_before_retry(
+    error: BaseException,
+    schedule: Iterator[float],
+    transient: Callable[[BaseException], bool],
+    on_retry: Callable[[BaseException, float], None] | None,
+) -> float | None:
+    """The sleep before the next attempt after ``error`` (``on_retry`` told of it), or
+    None when ``error`` is to be raised: not transient, or no attempt left."""
+    if not transient(error):
+        return None
+    delay = next(schedule, None)
+    if delay is not None and on_retry is not None:
+        on_retry(error, delay)
+    return delay
 
 
 def service_config(backoff: Backoff, methods: Iterable[tuple[str, str]]) -> str:

@@ -37,7 +37,6 @@ import functools
 import os
 import threading
 from collections.abc import AsyncIterator, Callable, Coroutine, Iterator
-from pathlib import Path
 from typing import Any, Concatenate, ParamSpec, TypeVar
 
 import grpc
@@ -46,7 +45,7 @@ from teacher_service.api import teacher_pb2 as pb
 from teacher_service.api import teacher_pb2_grpc as pb_grpc
 from teacher_service.client import calls
 from teacher_service.client.aio import AsyncEpisodeStream, AsyncTeacherClient
-from teacher_service.client.channel import ChannelConfig
+from teacher_service.client.channel import ConfiguredClient
 from teacher_service.loop_thread import LoopThread
 
 __all__ = ["EpisodeStream", "TeacherClient", "ValuesNeededError"]
@@ -211,7 +210,7 @@ def _blocking_stream(
     return blocking
 
 
-class TeacherClient:
+class TeacherClient(ConfiguredClient):
     """A connection to one teacher service.
 
     Args:
@@ -232,37 +231,13 @@ class TeacherClient:
     :class:`EpisodeStream`, one thread at a time).
     """
 
-    def __init__(
-        self,
-        address: str,
-        token: str | None = None,
-        tls: bool | bytes | str | Path = False,
-        timeout: float = 10.0,
-        retries: int = 5,
-        backoff_s: float = 0.05,
-        tls_server_name: str | None = None,
-    ) -> None:
-        self.config = ChannelConfig(
-            address, token, tls, timeout, max(1, retries), backoff_s, tls_server_name
-        )
-        self.address = address
-        self.timeout = timeout
-        self.retries = self.config.retries
-        self.backoff_s = backoff_s
+    def _connections(self) -> None:
         self.pid = os.getpid()
         """The process whose connections the client holds: gRPC channels do not survive a
         fork, so a client used in a child process opens its own (and this becomes its pid)."""
         self._clients: dict[asyncio.AbstractEventLoop, AsyncTeacherClient] = {}
         """The asyncio client (and its channel) of each event loop this one was used on."""
         self._lock = threading.Lock()
-
-    @classmethod
-    def from_config(cls, config: ChannelConfig) -> TeacherClient:
-        return cls(*config.arguments())
-
-    def __reduce__(self) -> tuple[Any, ...]:
-        # A gRPC channel cannot cross processes; its configuration can.
-        return (TeacherClient.from_config, (self.config,))
 
     # -- plumbing ------------------------------------------------------------------------
 
