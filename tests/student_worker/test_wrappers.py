@@ -10,6 +10,7 @@ from __future__ import annotations
 
 import functools
 import threading
+from collections.abc import Callable
 from pathlib import Path
 from typing import Any
 
@@ -169,6 +170,41 @@ def test_apply_task_maps_the_classroom_onto_the_env(tmp_path: Path) -> None:
         env.close()
 
 
+class KillAndRestart(threading.Thread):
+    """Kill -9 ``server`` once ``reported()`` reaches 8 (whatever the trainer is doing:
+    stepping, sampling or reporting), and start it again on the same address and file
+    only once ``retries()`` is positive: the client's calls outlasted the channel's own
+    retries, so the wrapper's reconnect is what rides it out."""
+
+    def __init__(
+        self, server: Serve, db: Path, reported: Callable[[], int], retries: Callable[[], int]
+    ) -> None:
+        super().__init__()
+        self.server, self.db, self.reported, self.retries = server, db, reported, retries
+        self.restarted = threading.Event()
+        self.failures: list[BaseException] = []
+
+    def run(self) -> None:
+        try:
+            while self.reported() < 8:
+                threading.Event().wait(0.005)
+            self.server.kill9()
+            while self.retries() == 0:
+                threading.Event().wait(0.01)
+            self.server = Serve(self.db, self.server.address)
+        except BaseException as error:
+            self.failures.append(error)
+        finally:
+            self.restarted.set()
+
+    def finished(self) -> Serve:
+        """Wait for it; the server now running (the restarted one)."""
+        self.join(120)
+        assert not self.failures, self.failures
+        assert self.restarted.is_set()
+        return self.server
+
+
 def test_kill_9_of_the_service_mid_training_loses_and_doubles_nothing(tmp_path: Path) -> None:
     db = tmp_path / "service.db"
     server = Serve(db)
@@ -177,30 +213,11 @@ def test_kill_9_of_the_service_mid_training_loses_and_doubles_nothing(tmp_path: 
         client.wait_ready(30)
         classroom(client)
     env = CurriculumWrapper(walker(), address, "walker", "s", reconnect_timeout_s=120)
-    restarted = threading.Event()
-    failures: list[BaseException] = []
-
-    def kill_and_restart() -> None:
-        nonlocal server
-        try:
-            while env.reported < 8:
-                threading.Event().wait(0.005)
-            server.kill9()  # whatever the trainer was doing: stepping, sampling or reporting
-            # Come back only once the wrapper's calls outlasted the channel's own retries.
-            while env.retries == 0:
-                threading.Event().wait(0.01)
-            server = Serve(db, address)
-            restarted.set()
-        except BaseException as error:
-            failures.append(error)
-            restarted.set()
-
-    killer = threading.Thread(target=kill_and_restart)
+    killer = KillAndRestart(server, db, lambda: env.reported, lambda: env.retries)
     killer.start()
     ended = train(env, 1400, seed=3)
-    killer.join(120)
-    assert not failures, failures
-    assert restarted.is_set() and env.retries > 0
+    server = killer.finished()
+    assert env.retries > 0
     assert len(ended) > 8 + 5  # trained on well after the restart
     with TeacherClient(address, timeout=30) as client:
         student = client.get_student("walker", "s")

@@ -13,7 +13,6 @@ from __future__ import annotations
 
 import copy
 import pickle
-import threading
 from collections.abc import Callable
 from pathlib import Path
 from typing import Any
@@ -28,7 +27,15 @@ from teacher_service.client import TeacherClient
 from teacher_service.testing import running_service
 from tests.student_worker import test_wrappers_success as success_case
 from tests.student_worker import test_wrappers_values as values_case
-from tests.student_worker.test_wrappers import FAST, HIGH, LOW, NAMES, REWARDS, walker
+from tests.student_worker.test_wrappers import (
+    FAST,
+    HIGH,
+    LOW,
+    NAMES,
+    REWARDS,
+    KillAndRestart,
+    walker,
+)
 from tests.teacher_service.test_service_restart import Serve
 
 LENGTHS = (30, 30, 30, 20)
@@ -285,31 +292,12 @@ def test_kill_9_of_the_service_mid_training_loses_and_doubles_nothing(tmp_path: 
         walkers_classroom(client, ("s",), "alp-gmm")
     batch = EpisodeBatch(address, "walker", "s", reconnect_timeout_s=120)
     envs = gym.vector.SyncVectorEnv(walkers(batch.client, "s", batch))
-    restarted = threading.Event()
-    failures: list[BaseException] = []
-
-    def kill_and_restart() -> None:
-        nonlocal server
-        try:
-            while batch.reported < 8:
-                threading.Event().wait(0.005)
-            server.kill9()  # whatever the loop was doing: stepping or sending
-            # Come back only once a send outlasted the stream's own retries.
-            while batch.retries == 0:
-                threading.Event().wait(0.01)
-            server = Serve(db, address)
-            restarted.set()
-        except BaseException as error:
-            failures.append(error)
-            restarted.set()
-
-    killer = threading.Thread(target=kill_and_restart)
+    killer = KillAndRestart(server, db, lambda: batch.reported, lambda: batch.retries)
     killer.start()
     ended = run(envs, 400)
-    killer.join(120)
+    server = killer.finished()
     envs.close()
-    assert not failures, failures
-    assert restarted.is_set() and batch.retries > 0
+    assert batch.retries > 0
     assert len(ended) > 8 + 20  # trained on well after the restart
     assert batch.messages < batch.reported == len(ended)
     with TeacherClient(address, timeout=30) as client:
