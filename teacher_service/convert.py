@@ -268,9 +268,15 @@ def report_ack_from_proto(message: pb.ReportEpisodeResponse) -> ReportAck:
     )
 
 
-def episode_from_proto(result: pb.EpisodeResult) -> tuple[EpisodeData, ValueAnswer | None]:
+def episode_from_proto(
+    result: pb.EpisodeResult,
+) -> tuple[EpisodeData | None, ValueAnswer | None]:
     """A result's episode data and value answer (read only by a teacher that
-    ``needs_values``; the success by one that ``reads_success``)."""
+    ``needs_values``; the success by one that ``reads_success``); (None, None) for a
+    plain report, the most common, which carries none of them."""
+    if not (result.steps or result.initial_observation or result.HasField("success")):
+        if not result.HasField("values"):
+            return None, None
     observation = None
     if result.initial_observation:
         observation = np.array(result.initial_observation, dtype=np.float64)

@@ -114,12 +114,10 @@ class TeacherServicer:
                 f"a reported task has at most {most} values (the server's max_dimensions), "
                 f"got {count:,}"
             )
-        task = list(result.task) or None
-        if not (result.steps or result.initial_observation or result.HasField("success")):
-            if not result.HasField("values"):  # a plain report (most): nothing more to read
-                return EpisodeReport(result.task_id, result.reward, task)
         episode, answer = convert.episode_from_proto(result)
-        return EpisodeReport(result.task_id, result.reward, task, episode, answer)
+        return EpisodeReport(
+            result.task_id, result.reward, list(result.task) or None, episode, answer
+        )
 
     def _stream_slot(self, method: str, context: Any) -> _StreamSlot:
         """A slot for a new stream, or RESOURCE_EXHAUSTED when all of them are taken."""
